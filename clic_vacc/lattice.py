@@ -1,0 +1,355 @@
+"""CLIC main-linac lattice: FODO with quadrupole spacing growing like sqrt(E).
+
+The line is a sequence of half-cells. A half-cell is one quadrupole slot
+(drift, thin-lens quadrupole + corrector at the slot centre, drift) followed
+by n girders; each girder holds `structures_per_girder` accelerating
+structures with interconnect drifts around them, and a BPM sits at the
+downstream end of every `bpm_every_girders`-th girder. n starts at
+`first_half_cell_girders` and grows as round(n0 sqrt(E/E0)) in whole girders.
+Quadrupoles are set for `phase_advance` per cell at their design energy;
+where n grows, four quadrupoles around the step are re-matched (thin-lens,
+Newton) so the periodic Twiss of the old sector is carried into the new one.
+
+The lattice compiles into flat arrays (xtrack-style) that one tracking
+kernel walks: element type, length, s at exit, and an index into the
+per-type tables (quadrupoles, structures, BPMs).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .beam import SlicedBunch, make_bunch
+from .config import MachineConfig
+from .wakes import longitudinal_loss
+
+DRIFT, STRUCTURE, QUADRUPOLE, BPM = 0, 1, 2, 3
+ELEMENT_NAMES = {DRIFT: "drift", STRUCTURE: "structure", QUADRUPOLE: "quadrupole", BPM: "bpm"}
+F_CHAIN, D_CHAIN = 0, 1
+
+
+@dataclass
+class Lattice:
+    """Compiled lattice. Lengths [m], energies [eV], strengths [1/m].
+
+    quad_k1l is the integrated normalized strength 1/f at the quadrupole's
+    design energy, positive = focusing in x (and defocusing in y).
+    """
+
+    element_type: np.ndarray  # int8
+    element_length: np.ndarray
+    element_s: np.ndarray  # s at element exit
+    element_index: np.ndarray  # into the per-type table, -1 for drifts
+    quad_s: np.ndarray
+    quad_k1l: np.ndarray
+    quad_chain: np.ndarray
+    quad_energy: np.ndarray
+    quad_half_cell: np.ndarray  # half-cell length downstream of each quadrupole [m]
+    struct_s: np.ndarray
+    struct_length: np.ndarray
+    struct_gradient: np.ndarray  # unloaded peak gradient [V/m]
+    struct_girder: np.ndarray
+    struct_energy_out: np.ndarray  # design (mean) energy after the structure
+    bpm_s: np.ndarray
+    bpm_energy: np.ndarray
+    bpm_girder: np.ndarray
+    initial_twiss: np.ndarray  # (2 planes x, y) x (beta [m], alpha)
+    design_gain: float  # mean energy gain per structure at nominal charge [eV]
+    length: float
+
+    @property
+    def n_quads(self) -> int:
+        return len(self.quad_s)
+
+    @property
+    def n_structures(self) -> int:
+        return len(self.struct_s)
+
+    @property
+    def n_bpms(self) -> int:
+        return len(self.bpm_s)
+
+    def cells_before(self, s: float) -> float:
+        """Number of FODO cells (two quadrupoles each) with a quadrupole before s."""
+        return float(np.count_nonzero(self.quad_s < s)) / 2.0
+
+
+def rf_wavenumber(cfg: MachineConfig) -> float:
+    return 2.0 * math.pi * cfg.rf_frequency / 299792458.0
+
+
+def slice_energy_gain(cfg: MachineConfig, bunch: SlicedBunch, population: float,
+                      gradient: float, length: float) -> np.ndarray:
+    """Energy gain of each slice in one structure [eV]: RF minus beam loading.
+
+    Sign convention: z > 0 is the head; gain = G L cos(phi + k z), so a
+    positive phase gives the tail (z < 0) more energy than the head.
+    """
+    k = rf_wavenumber(cfg)
+    gain = gradient * length * np.cos(math.radians(cfg.rf_phase) + k * bunch.z)
+    if cfg.longitudinal_wake:
+        loss = longitudinal_loss(bunch.z, population * bunch.slice_weight,
+                                 cfg.iris_radius, cfg.cell_gap, cfg.cell_period)
+        gain = gain - loss * length
+    return gain
+
+
+def _thin_fodo_k(half_cell: float, mu_deg: float) -> float:
+    """1/f of a symmetric thin-lens FODO with the given half-cell length."""
+    return 2.0 * math.sin(math.radians(mu_deg) / 2.0) / half_cell
+
+
+def _drift(L):
+    return np.array([[1.0, L], [0.0, 1.0]])
+
+
+def _kick(k):
+    return np.array([[1.0, 0.0], [-k, 1.0]])
+
+
+def _periodic_twiss(m: np.ndarray) -> tuple[float, float]:
+    cos_mu = 0.5 * (m[0, 0] + m[1, 1])
+    if abs(cos_mu) >= 1.0:
+        raise ValueError("unstable cell")
+    sin_mu = math.copysign(math.sqrt(1.0 - cos_mu ** 2), m[0, 1])
+    return m[0, 1] / sin_mu, (m[0, 0] - m[1, 1]) / (2.0 * sin_mu)
+
+
+def _transport_twiss(beta, alpha, m):
+    gamma = (1.0 + alpha ** 2) / beta
+    b = m[0, 0] ** 2 * beta - 2 * m[0, 0] * m[0, 1] * alpha + m[0, 1] ** 2 * gamma
+    a = (-m[0, 0] * m[1, 0] * beta + (m[0, 0] * m[1, 1] + m[0, 1] * m[1, 0]) * alpha
+         - m[0, 1] * m[1, 1] * gamma)
+    return b, a
+
+
+def _symplectic(m: np.ndarray) -> np.ndarray:
+    """Scale out adiabatic damping (det = E_in/E_out) so Twiss transport applies."""
+    return m / math.sqrt(abs(np.linalg.det(m)))
+
+
+def _segment_matrices(etype, elen, design_gain, e_inj):
+    """Design-particle 2x2 maps between consecutive quadrupole kicks.
+
+    seg[0] runs from the line entrance to the first kick, seg[j] (j >= 1)
+    from kick j-1 to kick j, seg[-1] from the last kick to the line end;
+    drifts and structures (with damping) are plane independent.
+    """
+    segs = []
+    m = np.eye(2)
+    energy = e_inj
+    for t, L in zip(etype, elen):
+        if t == DRIFT and L != 0.0:
+            m = _drift(L) @ m
+        elif t == STRUCTURE:
+            e_new = energy + design_gain
+            m = _drift(L / 2) @ np.diag([1.0, energy / e_new]) @ _drift(L / 2) @ m
+            energy = e_new
+        elif t == QUADRUPOLE:
+            segs.append(_symplectic(m))
+            m = np.eye(2)
+    segs.append(_symplectic(m))
+    return segs
+
+
+def _cell_twiss(segs, k1l, j, sign):
+    """Periodic Twiss just before kick j of the cell kick j .. kick j+2 (plane sign +-1)."""
+    m = segs[j + 2] @ _kick(sign * k1l[j + 1]) @ segs[j + 1] @ _kick(sign * k1l[j])
+    return _periodic_twiss(m)
+
+
+def _match_transition(segs: list[np.ndarray], strengths0: np.ndarray, start: list[tuple],
+                      target: list[tuple]) -> np.ndarray | None:
+    """Match n thin quadrupoles so both planes reach the target Twiss.
+
+    segs: the n+1 symplectic segment maps start->Q1, Q1->Q2, ..., Qn->target.
+    strengths0: nominal 1/f of Q1..Qn (x-plane sign convention).
+    start/target: [(beta, alpha) x, (beta, alpha) y].
+    Levenberg-Marquardt on the 4 Twiss conditions plus a weak pull towards
+    the nominal strengths, which picks the gentlest of the many solutions.
+    Returns None if the Twiss conditions cannot be met to 1e-7.
+    """
+    n = len(strengths0)
+    k_nom = strengths0.astype(float)
+    reg = 1e-4
+
+    def twiss_residual(ks):
+        out = []
+        for plane, sgn in ((0, 1.0), (1, -1.0)):
+            b, a = start[plane]
+            m = segs[0]
+            for i, kq in enumerate(ks):
+                m = segs[i + 1] @ _kick(sgn * kq) @ m
+            b1, a1 = _transport_twiss(b, a, m)
+            out += [(b1 - target[plane][0]) / target[plane][0], a1 - target[plane][1]]
+        return np.array(out)
+
+    def residual(ks):
+        return np.concatenate([twiss_residual(ks), reg * (ks - k_nom) / np.abs(k_nom)])
+
+    ks = k_nom.copy()
+    lam = 1e-3
+    r = residual(ks)
+    for _ in range(100):
+        cost = float(r @ r)
+        jac = np.empty((r.size, n))
+        for j in range(n):
+            dk = 1e-7 * abs(k_nom[j])
+            kp = ks.copy()
+            kp[j] += dk
+            jac[:, j] = (residual(kp) - r) / dk
+        jtj = jac.T @ jac
+        step = np.linalg.solve(jtj + lam * np.diag(np.diag(jtj)), -jac.T @ r)
+        trial = ks + step
+        rt = residual(trial)
+        if rt @ rt < cost:
+            converged = cost - float(rt @ rt) < 1e-20
+            ks, r, lam = trial, rt, max(lam / 3.0, 1e-12)
+            if converged:
+                break
+        else:
+            lam *= 4.0
+            if lam > 1e12:
+                break
+    # polish without the pull: minimum-norm Gauss-Newton steps on the Twiss conditions
+    for _ in range(20):
+        rt = twiss_residual(ks)
+        if np.max(np.abs(rt)) < 1e-12:
+            break
+        jac = np.empty((4, n))
+        for j in range(n):
+            dk = 1e-7 * abs(k_nom[j])
+            kp = ks.copy()
+            kp[j] += dk
+            jac[:, j] = (twiss_residual(kp) - rt) / dk
+        ks = ks - np.linalg.lstsq(jac, rt, rcond=None)[0]
+    ok = np.all(np.sign(ks) == np.sign(k_nom)) and np.all(np.abs(ks) < 2.0 * np.abs(k_nom))
+    return ks if ok and np.max(np.abs(twiss_residual(ks))) < 1e-9 else None
+
+
+def build_lattice(cfg: MachineConfig, bunch: SlicedBunch | None = None) -> Lattice:
+    """Build the linac for `cfg`: add half-cells until the design energy reaches final_energy."""
+    if bunch is None:
+        bunch = make_bunch(cfg.bunch_length, cfg.cut_tail, cfg.cut_head, cfg.n_slices,
+                           cfg.n_energies, cfg.energy_spread)
+    gain = slice_energy_gain(cfg, bunch, cfg.bunch_population, cfg.gradient, cfg.structure_length)
+    design_gain = float(np.dot(gain, bunch.slice_weight))
+    if design_gain <= 0.0:
+        raise ValueError("beam loading exceeds the RF gain: no acceleration")
+
+    n_sg = cfg.structures_per_girder
+    spacer = (cfg.girder_length - n_sg * cfg.structure_length) / n_sg  # drift around each structure
+    Lq = cfg.quadrupole_length
+    etype, elen, eidx = [], [], []
+    quad_energy, quad_half, quad_chain = [], [], []
+    struct_girder, struct_eout = [], []
+    bpm_girder, bpm_energy = [], []
+    energy = cfg.injection_energy
+    n_prev = cfg.first_half_cell_girders
+    girder = 0
+    chain = F_CHAIN
+    done = False
+    while not done:
+        n = max(n_prev, int(round(cfg.first_half_cell_girders * math.sqrt(energy / cfg.injection_energy))))
+        n_prev = n
+        # quadrupole slot
+        etype += [DRIFT, QUADRUPOLE, DRIFT]
+        elen += [Lq / 2, 0.0, Lq / 2]
+        eidx += [-1, len(quad_energy), -1]
+        quad_energy.append(energy)
+        quad_half.append(Lq + n * cfg.girder_length)
+        quad_chain.append(chain)
+        chain = 1 - chain
+        for _ in range(n):
+            for _s in range(n_sg):
+                etype += [DRIFT, STRUCTURE, DRIFT]
+                elen += [spacer / 2, cfg.structure_length, spacer / 2]
+                eidx += [-1, len(struct_girder), -1]
+                energy += design_gain
+                struct_girder.append(girder)
+                struct_eout.append(energy)
+            if girder % cfg.bpm_every_girders == cfg.bpm_every_girders - 1:
+                etype.append(BPM)
+                elen.append(0.0)
+                eidx.append(len(bpm_girder))
+                bpm_girder.append(girder)
+                bpm_energy.append(energy)
+            girder += 1
+            if energy >= cfg.final_energy:
+                done = True
+                break
+
+    etype = np.array(etype, dtype=np.int8)
+    elen = np.array(elen, dtype=float)
+    es = np.cumsum(elen)
+    eidx = np.array(eidx, dtype=np.int64)
+    quad_half = np.array(quad_half)
+    quad_chain = np.array(quad_chain, dtype=np.int64)
+    k_nom = np.array([_thin_fodo_k(h, cfg.phase_advance) for h in quad_half])
+    sign = np.where(quad_chain == F_CHAIN, 1.0, -1.0)
+    k1l = sign * k_nom
+    # the quadrupole where the spacing changes sits between two lengths: use the mean
+    for i in range(1, len(k1l)):
+        if quad_half[i] != quad_half[i - 1]:
+            k1l[i] = sign[i] * _thin_fodo_k(0.5 * (quad_half[i] + quad_half[i - 1]), cfg.phase_advance)
+
+    segs = _segment_matrices(etype, elen, design_gain, cfg.injection_energy)
+    if cfg.match_transitions:
+        k1l = _match_all_transitions(k1l, quad_half, segs)
+    # initial Twiss: periodic solution of the first cell, carried back to the entrance
+    twiss0 = np.zeros((2, 2))
+    for plane, sg in ((0, 1.0), (1, -1.0)):
+        b, a = _cell_twiss(segs, k1l, 0, sg)
+        twiss0[plane] = _transport_twiss(b, a, np.linalg.inv(segs[0]))
+
+    quad_rows = np.flatnonzero(etype == QUADRUPOLE)
+    struct_rows = np.flatnonzero(etype == STRUCTURE)
+    bpm_rows = np.flatnonzero(etype == BPM)
+    return Lattice(
+        element_type=etype, element_length=elen, element_s=es, element_index=eidx,
+        quad_s=es[quad_rows], quad_k1l=k1l, quad_chain=quad_chain,
+        quad_energy=np.array(quad_energy), quad_half_cell=quad_half,
+        struct_s=es[struct_rows] - cfg.structure_length / 2,
+        struct_length=np.full(len(struct_rows), cfg.structure_length),
+        struct_gradient=np.full(len(struct_rows), cfg.gradient),
+        struct_girder=np.array(struct_girder, dtype=np.int64),
+        struct_energy_out=np.array(struct_eout),
+        bpm_s=es[bpm_rows], bpm_energy=np.array(bpm_energy),
+        bpm_girder=np.array(bpm_girder, dtype=np.int64),
+        initial_twiss=twiss0, design_gain=design_gain, length=float(es[-1]),
+    )
+
+
+def _match_all_transitions(k1l, quad_half, segs, n_match=6):
+    """Re-match the `n_match` quadrupoles around every spacing step.
+
+    The Twiss is carried along the design line (with damping scaled out);
+    at a step after quadrupole i the quadrupoles i-h .. i+h-1 (h = n_match/2)
+    are matched from the Twiss just after quadrupole i-h-1 to the periodic
+    Twiss of the new sector's first cell just before quadrupole i+h.
+    Carrying the actual Twiss corrects residual mismatch from acceleration.
+    """
+    k1l = k1l.copy()
+    n = len(k1l)
+    h = n_match // 2
+    for i in range(h + 1, n - h - 2):
+        if quad_half[i] == quad_half[i - 1]:
+            continue
+        if np.any(quad_half[i - h - 1:i] != quad_half[i - 1]) or np.any(quad_half[i:i + h + 2] != quad_half[i]):
+            continue  # steps too close to match independently; keep mean strengths
+        first = i - h  # first matched quadrupole
+        start, target = [], []
+        for sg in (1.0, -1.0):  # x, y
+            m = np.eye(2)
+            for j in range(first):  # kick 0 .. kick first-1, with the segments between
+                m = _kick(sg * k1l[j]) @ m
+                if j < first - 1:
+                    m = segs[j + 1] @ m
+            start.append(_transport_twiss(*_cell_twiss(segs, k1l, 0, sg), m))
+            target.append(_cell_twiss(segs, k1l, first + n_match, sg))
+        ks = _match_transition(segs[first:first + n_match + 1], k1l[first:first + n_match], start, target)
+        if ks is not None:
+            k1l[first:first + n_match] = ks
+    return k1l
