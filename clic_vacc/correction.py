@@ -1,0 +1,386 @@
+"""Beam-based alignment from measured data: one-to-one, DFS, WFS, MW, MW+DF, DW.
+
+Every method minimises, window by window, a weighted sum of squares over the
+corrector kicks theta of the window:
+
+    w_abs |u0 + R0 theta|^2 + sum_t w_t |(u_t - u0) + (R_t - R0) theta|^2
+
+with u0, R0 the readings/responses at the nominal condition (N, p0) and
+u_t, R_t those of each test condition t of the method:
+
+    one-to-one  -
+    DFS         (N, p0 + delta)                  [dispersion-free]
+    DFS-quad    (N, both chains x (1 + delta))
+    WFS         (N, F x (1 + delta), D x (1 - delta))
+    MW          (N * charge_ratio, p0)           [measured wakefield]
+    MW+DF       (N * charge_ratio, p0) with w_wake and (N, p0 + delta) with w_disp
+    DW          (N * charge_ratio, p0 + delta) and (N * charge_ratio, p0 - delta)
+                [dispersive wakefield, seed eq. 3]
+
+Responses are measured (kick each corrector by +-dtheta, average pulses,
+central difference, per condition) or taken from the wake-free design model.
+The loop only talks to a `MachineInterface`, so it runs unchanged on the
+in-process machine and over ROS.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from .interface import Acquisition, MachineInterface
+
+METHODS = ("one-to-one", "DFS", "DFS-quad", "WFS", "MW", "MW+DF", "DW")
+RESPONSES = ("measured", "model")
+
+
+@dataclass(frozen=True)
+class TestCondition:
+    """A test-beam condition relative to nominal: charge ratio, energy offset, chain scaling."""
+
+    charge_ratio: float = 1.0
+    energy_offset: float = 0.0
+    scale_f: float = 1.0
+    scale_d: float = 1.0
+
+
+NOMINAL = TestCondition()
+
+
+@dataclass
+class ScheduleEntry:
+    """From the previous entry's `until_s` up to this `until_s` [m], use these overrides."""
+
+    until_s: float
+    overrides: dict
+
+
+@dataclass
+class CorrectionSettings:
+    """All knobs of a correction run (defaults: the seed's DW set-up).
+
+    Units: delta [1], dtheta [rad], s [m]; weights dimensionless relative to
+    the trajectory term.
+    """
+
+    method: str = "DW"
+    response: str = "measured"
+    planes: str = "xy"
+    window_correctors: int = 18  # seed: 18 quadrupoles = 9 cells
+    window_bpms: int = 50  # seed: 50 BPMs downstream of the first corrector
+    overlap: int = 9  # correctors shared by successive windows (seed: 9 half-cells)
+    weight_abs: float = 1.0
+    weight_diff: float = 100.0  # seed: best at about 100 (10-100x the trajectory term)
+    weight_wake: float = 100.0  # MW+DF only
+    weight_disp: float = 100.0  # MW+DF only
+    delta: float = 0.01  # test-beam energy offset / chain detuning
+    charge_ratio: float = 0.1  # test-beam charge N/10
+    dtheta: float = 5e-6  # response-measurement kick [rad]
+    pulses: int = 1  # pulses averaged per reading
+    svd_cut: float = 1e-4  # singular values below cut * s_max are dropped
+    tikhonov: float = 0.0  # extra ridge term (relative to s_max^2)
+    gain: float = 1.0
+    iterations: int = 1  # per window
+    passes: int = 1  # sweeps over the whole line
+    s_start: float = 0.0
+    s_stop: float = math.inf
+    schedule: list = field(default_factory=list)  # list of ScheduleEntry or dicts
+
+    def __post_init__(self):
+        self.schedule = [e if isinstance(e, ScheduleEntry) else ScheduleEntry(
+            float(e["until_s"]), {k: v for k, v in e.items() if k != "until_s"}) for e in self.schedule]
+        self.validate()
+
+    def validate(self) -> None:
+        if self.method not in METHODS:
+            raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
+        if self.response not in RESPONSES:
+            raise ValueError(f"response must be one of {RESPONSES}, got {self.response!r}")
+        if self.planes not in ("x", "y", "xy"):
+            raise ValueError("planes must be 'x', 'y' or 'xy'")
+        for k in ("window_correctors", "window_bpms", "pulses", "iterations", "passes"):
+            if int(getattr(self, k)) < 1:
+                raise ValueError(f"{k} must be >= 1")
+        if not 0 <= self.overlap < self.window_correctors:
+            raise ValueError("overlap must be in [0, window_correctors)")
+        for k in ("weight_abs", "weight_diff", "weight_wake", "weight_disp", "svd_cut", "tikhonov"):
+            v = getattr(self, k)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"{k} must be finite and >= 0")
+        if not (0 < self.delta <= 0.1):
+            raise ValueError("delta must be in (0, 0.1]")
+        if not (0 < self.charge_ratio < 1):
+            raise ValueError("charge_ratio must be in (0, 1)")
+        if not (0 < self.gain <= 1):
+            raise ValueError("gain must be in (0, 1]")
+        if not (self.dtheta > 0 and math.isfinite(self.dtheta)):
+            raise ValueError("dtheta must be > 0")
+        for e in self.schedule:
+            unknown = set(e.overrides) - {"method", "weight_abs", "weight_diff", "weight_wake",
+                                          "weight_disp", "iterations", "gain"}
+            if unknown:
+                raise ValueError(f"schedule entry at {e.until_s} m: cannot override {sorted(unknown)}")
+            if "method" in e.overrides and e.overrides["method"] not in METHODS:
+                raise ValueError(f"schedule entry at {e.until_s} m: unknown method {e.overrides['method']!r}")
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "CorrectionSettings":
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - names
+        if unknown:
+            raise ValueError(f"unknown correction setting(s): {sorted(unknown)}")
+        return cls(**d)
+
+    def at(self, s: float) -> "CorrectionSettings":
+        """The settings in force for a window starting at s (schedule applied)."""
+        for e in self.schedule:
+            if s < e.until_s:
+                return dataclasses.replace(self, schedule=[], **e.overrides)
+        return dataclasses.replace(self, schedule=[])
+
+    def terms(self) -> list[tuple[TestCondition, float]]:
+        """(test condition, weight) of every difference term of the method."""
+        d, q = self.delta, self.charge_ratio
+        m = self.method
+        if m == "one-to-one":
+            return []
+        if m == "DFS":
+            return [(TestCondition(energy_offset=d), self.weight_diff)]
+        if m == "DFS-quad":
+            return [(TestCondition(scale_f=1 + d, scale_d=1 + d), self.weight_diff)]
+        if m == "WFS":
+            return [(TestCondition(scale_f=1 + d, scale_d=1 - d), self.weight_diff)]
+        if m == "MW":
+            return [(TestCondition(charge_ratio=q), self.weight_diff)]
+        if m == "MW+DF":
+            return [(TestCondition(charge_ratio=q), self.weight_wake),
+                    (TestCondition(energy_offset=d), self.weight_disp)]
+        if m == "DW":
+            # seed eq. 3: both signs of delta, each compared with the nominal beam
+            return [(TestCondition(charge_ratio=q, energy_offset=d), self.weight_diff),
+                    (TestCondition(charge_ratio=q, energy_offset=-d), self.weight_diff)]
+        raise ValueError(m)
+
+
+@dataclass
+class ProgressEvent:
+    window: int
+    n_windows: int
+    iteration: int
+    first_corrector: int
+    last_corrector: int
+    method: str
+    residual_before: float  # rms nominal reading over the window BPMs [m]
+    residual_after: float
+    pulses_used: int
+    kicks_x: np.ndarray
+    kicks_y: np.ndarray
+    pass_index: int = 0
+
+
+@dataclass
+class CorrectionResult:
+    kicks_x: np.ndarray
+    kicks_y: np.ndarray
+    windows: list = field(default_factory=list)  # one dict per window iteration
+    pulses_used: int = 0
+    stopped: bool = False
+
+
+def windows_for(layout, settings: CorrectionSettings) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(corrector indices, BPM indices) of every window between s_start and s_stop."""
+    cs, bs = layout.corrector_s, layout.bpm_s
+    usable = np.flatnonzero((cs >= settings.s_start) & (cs < settings.s_stop))
+    if usable.size == 0:
+        return []
+    step = settings.window_correctors - settings.overlap
+    out = []
+    first = int(usable[0])
+    last_allowed = int(usable[-1])
+    while first <= last_allowed:
+        corr = np.arange(first, min(first + settings.window_correctors, last_allowed + 1))
+        downstream = np.flatnonzero(bs > cs[corr[0]])
+        bpms = downstream[:settings.window_bpms]
+        if bpms.size == 0:
+            break
+        # keep only correctors with at least one window BPM downstream
+        corr = corr[cs[corr] < bs[bpms[-1]]]
+        if corr.size:
+            out.append((corr, bpms))
+        if first + settings.window_correctors > last_allowed:
+            break
+        first += step
+    return out
+
+
+class NoValidReadings(ValueError):
+    """Every reading of a window is invalid (beam lost): nothing to fit."""
+
+
+def solve_window(blocks: list[tuple[np.ndarray, np.ndarray, float]], svd_cut: float,
+                 tikhonov: float = 0.0) -> np.ndarray:
+    """Weighted least squares: minimise sum_k w_k |b_k + A_k theta|^2.
+
+    Rows with NaN (invalid BPMs) are dropped. SVD with a relative cut (and
+    optional ridge) handles rank-deficient windows. Returns the kick change.
+    """
+    rows_a, rows_b = [], []
+    for a, b, w in blocks:
+        if w <= 0:
+            continue
+        ok = np.isfinite(b) & np.all(np.isfinite(a), axis=1)
+        rows_a.append(math.sqrt(w) * a[ok])
+        rows_b.append(math.sqrt(w) * b[ok])
+    if not rows_a:
+        raise NoValidReadings("no valid readings in the window")
+    A = np.vstack(rows_a)
+    b = np.concatenate(rows_b)
+    if A.shape[0] == 0:
+        raise NoValidReadings("no valid readings in the window")
+    u, s, vt = np.linalg.svd(A, full_matrices=False)
+    if s.size == 0 or s[0] == 0:
+        return np.zeros(A.shape[1])
+    keep = s > svd_cut * s[0]
+    ridge = tikhonov * s[0] ** 2
+    inv = np.where(keep, s / (s ** 2 + ridge), 0.0)
+    return -(vt.T * inv) @ (u.T @ b)
+
+
+class _Measurement:
+    """Readings and measured responses per condition, with reuse across windows.
+
+    Responses are linear in the kicks, so a corrector's column (over all
+    BPMs) measured once per condition serves every window that contains it.
+    """
+
+    def __init__(self, iface: MachineInterface, settings: CorrectionSettings):
+        self.iface = iface
+        self.s = settings
+        self.columns: dict[TestCondition, dict[int, tuple[np.ndarray, np.ndarray]]] = {}
+        self.current: TestCondition | None = None
+
+    def set_condition(self, c: TestCondition):
+        if c == self.current:
+            return
+        lay = self.iface.layout
+        self.iface.set_condition(bunch_population=lay.nominal_population * c.charge_ratio,
+                                 energy_offset=c.energy_offset, quad_scaling=(c.scale_f, c.scale_d))
+        self.current = c
+
+    def read(self, c: TestCondition) -> Acquisition:
+        self.set_condition(c)
+        return self.iface.acquire(self.s.pulses)
+
+    def measured_columns(self, c: TestCondition, correctors: np.ndarray, kicks_x, kicks_y):
+        """Response columns (x, y) [m/rad] of `correctors` under condition c."""
+        have = self.columns.setdefault(c, {})
+        todo = [j for j in correctors if j not in have]
+        if todo:
+            self.set_condition(c)
+            limit = self.iface.layout.corrector_limit
+            for j in todo:
+                reads = []
+                for sign in (+1.0, -1.0):
+                    kx, ky = kicks_x.copy(), kicks_y.copy()
+                    kx[j] = np.clip(kx[j] + sign * self.s.dtheta, -limit, limit)
+                    ky[j] = np.clip(ky[j] + sign * self.s.dtheta, -limit, limit)
+                    self.iface.set_correctors(x=kx, y=ky)
+                    reads.append((self.iface.acquire(self.s.pulses), kx[j], ky[j]))
+                (ap, xp_, yp_), (am, xm_, ym_) = reads
+                have[j] = ((ap.x - am.x) / (xp_ - xm_), (ap.y - am.y) / (yp_ - ym_))
+            self.iface.set_correctors(x=kicks_x, y=kicks_y)
+        rx = np.stack([have[j][0] for j in correctors], axis=1)
+        ry = np.stack([have[j][1] for j in correctors], axis=1)
+        return rx, ry
+
+    def model_columns(self, c: TestCondition, correctors: np.ndarray):
+        rx, ry = self.iface.model.response(c.energy_offset, c.scale_f, c.scale_d)
+        return rx[:, correctors], ry[:, correctors]
+
+
+def run_correction(iface: MachineInterface, settings: CorrectionSettings,
+                   progress: Callable[[ProgressEvent], None] | None = None,
+                   stop: Callable[[], bool] | None = None) -> CorrectionResult:
+    """Correct the line window by window; returns the applied kicks and a log.
+
+    `stop()` is polled between steps: when it returns True the run ends
+    after the current step with every applied setpoint known.
+    """
+    lay = iface.layout
+    kx, ky = (np.asarray(v, dtype=float).copy() for v in iface.correctors())
+    meas = _Measurement(iface, settings)
+    wins = windows_for(lay, settings)
+    result = CorrectionResult(kx, ky)
+    limit = lay.corrector_limit
+    planes = settings.planes
+    for pass_index in range(settings.passes):
+        for w, (corr, bpms) in enumerate(wins):
+            local = settings.at(float(lay.corrector_s[corr[0]]))
+            terms = local.terms()
+            for it in range(local.iterations):
+                if stop is not None and stop():
+                    result.stopped = True
+                    _finish(result, kx, ky, iface)
+                    return result
+                u0 = meas.read(NOMINAL)
+                reads = [(c, w_t, meas.read(c)) for c, w_t in terms]
+                blocks_x, blocks_y = [], []
+                conds = [NOMINAL] + [c for c, _, _ in reads]
+                resp = {}
+                for c in conds:
+                    if settings.response == "measured":
+                        resp[c] = meas.measured_columns(c, corr, kx, ky)
+                    else:
+                        resp[c] = meas.model_columns(c, corr)
+                r0x, r0y = resp[NOMINAL]
+                blocks_x.append((r0x[bpms], u0.x[bpms], local.weight_abs))
+                blocks_y.append((r0y[bpms], u0.y[bpms], local.weight_abs))
+                for c, w_t, a in reads:
+                    rcx, rcy = resp[c]
+                    blocks_x.append(((rcx - r0x)[bpms], (a.x - u0.x)[bpms], w_t))
+                    blocks_y.append(((rcy - r0y)[bpms], (a.y - u0.y)[bpms], w_t))
+                skipped = []
+                for plane, blocks, k in (("x", blocks_x, kx), ("y", blocks_y, ky)):
+                    if plane not in planes:
+                        continue
+                    try:
+                        dk = solve_window(blocks, local.svd_cut, local.tikhonov)
+                    except NoValidReadings:
+                        skipped.append(plane)  # beam lost over the whole window: leave it
+                        continue
+                    k[corr] = np.clip(k[corr] + local.gain * dk, -limit, limit)
+                meas.set_condition(NOMINAL)
+                iface.set_correctors(x=kx, y=ky)
+                after = iface.acquire(settings.pulses)
+                before_rms = _rms(u0.y[bpms] if "y" in planes else u0.x[bpms])
+                after_rms = _rms(after.y[bpms] if "y" in planes else after.x[bpms])
+                entry = dict(window=w, iteration=it, pass_index=pass_index, method=local.method,
+                             first_corrector=int(corr[0]), last_corrector=int(corr[-1]),
+                             first_bpm=int(bpms[0]), last_bpm=int(bpms[-1]),
+                             s=float(lay.corrector_s[corr[0]]), residual_before=before_rms,
+                             residual_after=after_rms, pulses_used=iface.pulses_used(),
+                             skipped_planes="".join(skipped))
+                result.windows.append(entry)
+                if progress is not None:
+                    progress(ProgressEvent(w, len(wins), it, int(corr[0]), int(corr[-1]), local.method,
+                                           before_rms, after_rms, iface.pulses_used(), kx.copy(), ky.copy(),
+                                           pass_index))
+    _finish(result, kx, ky, iface)
+    return result
+
+
+def _finish(result: CorrectionResult, kx, ky, iface):
+    meas_kx, meas_ky = iface.correctors()
+    result.kicks_x, result.kicks_y = np.asarray(meas_kx).copy(), np.asarray(meas_ky).copy()
+    result.pulses_used = iface.pulses_used()
+    # leave the machine at the nominal condition
+    iface.set_condition(bunch_population=iface.layout.nominal_population, energy_offset=0.0,
+                        quad_scaling=(1.0, 1.0))
+
+
+def _rms(v: np.ndarray) -> float:
+    v = v[np.isfinite(v)]
+    return float(np.sqrt(np.mean(v ** 2))) if v.size else float("nan")

@@ -1,0 +1,192 @@
+"""The small machine interface a correction program is written against.
+
+A control program sees only what a control room sees: the layout (names,
+s, design energies, the design optics model), BPM readings averaged over
+pulses, and readbacks of what it set. `InProcessMachine` implements the
+interface over `Machine` (studies, tests); the ROS adapter in
+`clic_vacc_nodes` implements it over topics. The correction loop in
+`correction.py` runs unchanged on either.
+"""
+from __future__ import annotations
+
+import abc
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .config import MachineConfig
+from .lattice import Lattice, build_lattice
+from .machine import Machine, design_response
+
+
+@dataclass(frozen=True)
+class MachineState:
+    """The state a reading was taken under (guarantee 1 of the contract)."""
+
+    bunch_population: float  # particles per bunch
+    energy_offset: float  # relative [1]
+    quad_scale_f: float
+    quad_scale_d: float
+    corrector_revision: int
+
+
+@dataclass
+class Layout:
+    """Published layout: what the control room knows about the machine."""
+
+    bpm_names: list[str]
+    bpm_s: np.ndarray  # [m]
+    bpm_energy: np.ndarray  # design energy [eV]
+    corrector_names: list[str]
+    corrector_s: np.ndarray
+    corrector_energy: np.ndarray
+    corrector_chain: np.ndarray  # 0 = F, 1 = D
+    corrector_limit: float  # [rad]
+    nominal_population: float
+    bpm_resolution: float  # nominal, as specified [m]
+
+    @property
+    def n_bpms(self) -> int:
+        return len(self.bpm_names)
+
+    @property
+    def n_correctors(self) -> int:
+        return len(self.corrector_names)
+
+
+class DesignModel:
+    """Wake-free optics model of the design lattice (no misalignments).
+
+    The control room's model: built from the published machine configuration
+    alone, it predicts R12 from every corrector to every BPM for an on-design
+    particle, optionally energy-offset or with scaled quadrupole chains.
+    """
+
+    def __init__(self, cfg: MachineConfig, lattice: Lattice | None = None):
+        self.cfg = cfg
+        self.lattice = lattice if lattice is not None else build_lattice(cfg)
+        self._cache: dict = {}
+
+    def response(self, energy_offset: float = 0.0, scale_f: float = 1.0, scale_d: float = 1.0):
+        key = (float(energy_offset), float(scale_f), float(scale_d))
+        if key not in self._cache:
+            self._cache[key] = design_response(self.lattice, self.cfg, *key)
+        return self._cache[key]
+
+
+@dataclass
+class Acquisition:
+    """BPM readings averaged over pulses taken under one machine state."""
+
+    x: np.ndarray  # mean reading [m], NaN where invalid
+    y: np.ndarray
+    x_std: np.ndarray
+    y_std: np.ndarray
+    valid: np.ndarray  # valid in every pulse used
+    n_pulses: int
+    state: MachineState
+    pulse_ids: list[int] = field(default_factory=list)
+
+
+class MachineInterface(abc.ABC):
+    """Set settings, wait until applied, acquire N pulses."""
+
+    layout: Layout
+    model: DesignModel
+
+    @abc.abstractmethod
+    def set_correctors(self, x: np.ndarray | None = None, y: np.ndarray | None = None) -> None:
+        """Set absolute corrector kicks [rad] (full arrays); returns once applied."""
+
+    @abc.abstractmethod
+    def correctors(self) -> tuple[np.ndarray, np.ndarray]:
+        """Readback of the applied corrector kicks (x, y) [rad]."""
+
+    @abc.abstractmethod
+    def set_condition(self, bunch_population: float | None = None, energy_offset: float | None = None,
+                      quad_scaling: tuple[float, float] | None = None) -> None:
+        """Set the beam/optics condition; returns once applied."""
+
+    @abc.abstractmethod
+    def acquire(self, n_pulses: int) -> Acquisition:
+        """Average n_pulses readings taken under the current (applied) state."""
+
+    def pulses_used(self) -> int:
+        """Pulses consumed so far (including settling); for accounting."""
+        return 0
+
+
+class InProcessMachine(MachineInterface):
+    """MachineInterface over an in-process `Machine`.
+
+    `latency` pulses pass after each change before readings are used, as
+    the ROS machine does, so pulse accounting matches operation.
+    """
+
+    def __init__(self, machine: Machine, latency: int = 0):
+        self.machine = machine
+        self.latency = int(latency)
+        lat = machine.lattice
+        self.layout = Layout(
+            bpm_names=machine.bpm_names(), bpm_s=lat.bpm_s.copy(), bpm_energy=lat.bpm_energy.copy(),
+            corrector_names=machine.corrector_names(), corrector_s=lat.quad_s.copy(),
+            corrector_energy=lat.quad_energy.copy(), corrector_chain=lat.quad_chain.copy(),
+            corrector_limit=machine.cfg.corrector_limit, nominal_population=machine.cfg.bunch_population,
+            bpm_resolution=machine.bpm_resolution)
+        self.model = DesignModel(machine.cfg, lat)
+        self._pulses = 0
+
+    def _settle(self):
+        for _ in range(self.latency):
+            self.machine.pulse()
+            self._pulses += 1
+
+    def set_correctors(self, x=None, y=None) -> None:
+        self.machine.set_corrector_kicks(x=x, y=y)
+        self._settle()
+
+    def correctors(self):
+        return self.machine.corrector_kicks()
+
+    def set_condition(self, bunch_population=None, energy_offset=None, quad_scaling=None) -> None:
+        m = self.machine
+        if bunch_population is not None:
+            m.set_bunch_population(bunch_population)
+        if energy_offset is not None:
+            m.set_energy_offset(energy_offset)
+        if quad_scaling is not None:
+            m.set_quad_scaling(*quad_scaling)
+        self._settle()
+
+    def state(self) -> MachineState:
+        c = self.machine.condition
+        return MachineState(c.population, c.energy_offset, c.scale_f, c.scale_d, self.machine.settings_revision)
+
+    def acquire(self, n_pulses: int) -> Acquisition:
+        if n_pulses < 1:
+            raise ValueError("n_pulses must be >= 1")
+        xs, ys, ids = [], [], []
+        valid = np.ones(self.layout.n_bpms, dtype=bool)
+        for _ in range(n_pulses):
+            p = self.machine.pulse()
+            xs.append(p.bpm_x)
+            ys.append(p.bpm_y)
+            ids.append(p.pulse_id)
+            valid &= p.valid
+        self._pulses += n_pulses
+        return average_readings(xs, ys, valid, self.state(), ids)
+
+    def pulses_used(self) -> int:
+        return self._pulses
+
+
+def average_readings(xs, ys, valid, state: MachineState, ids) -> Acquisition:
+    """Mean and spread of per-pulse readings; a BPM invalid in any pulse is invalid."""
+    x = np.asarray(xs, dtype=float)
+    y = np.asarray(ys, dtype=float)
+    with np.errstate(invalid="ignore"):
+        xm = np.where(valid, x.mean(axis=0), np.nan)
+        ym = np.where(valid, y.mean(axis=0), np.nan)
+        xsd = x.std(axis=0) if len(x) > 1 else np.zeros(x.shape[1])
+        ysd = y.std(axis=0) if len(y) > 1 else np.zeros(y.shape[1])
+    return Acquisition(xm, ym, xsd, ysd, np.asarray(valid, dtype=bool), len(xs), state, list(ids))
