@@ -14,8 +14,16 @@ setup(
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
         ("share/" + package_name, ["package.xml"]),
-        (os.path.join("share", package_name, "config"), glob("config/*.yaml")),
-        (os.path.join("share", package_name, "msg_docs"), glob("msg_docs/*.md")),
+    ]
+    # An empty glob (or a directory git did not check out because it is
+    # empty) just drops the entry; sorted for a reproducible install.
+    + [
+        (os.path.join("share", package_name, sub), files)
+        for sub, files in (
+            ("config", sorted(glob("config/*.yaml"))),
+            ("msg_docs", sorted(glob("msg_docs/*.md"))),
+        )
+        if files
     ],
     install_requires=["setuptools"],
     zip_safe=True,

@@ -1,0 +1,120 @@
+# clic_vacc developer/CI entry points.  `make test` is what .ci/run calls.
+#
+# Layout decisions (see also test/ros_helpers.py):
+#   * .venv holds every dependency, ROS 2 Jazzy included (PyPI wheels).
+#   * `colcon build` (isolated layout) installs the package into
+#     install/clic_vacc, so executables land in install/clic_vacc/lib/clic_vacc
+#     where `ros2 run` looks; `pip install .` would put them in bin/.
+#   * AMENT_PREFIX_PATH = install/clic_vacc first, then .venv: nothing sets it
+#     for PyPI ROS, and ament_index lookups (rclpy message support, our own
+#     package prefix) fail without it.  Our prefix first so a stray
+#     `pip install .` into .venv cannot shadow the colcon build.
+#   * PYTHONPATH = source tree first, then the install site-packages.  Every
+#     process (pytest, demo, bench and the nodes started from
+#     install/.../lib/clic_vacc/<exe>) imports one copy of the code: the
+#     source tree.  install/ supplies the executables, the entry-point
+#     metadata they need (egg-info), the ament index marker and share/.
+#     test/test_ament_layout.py separately runs executables with the install
+#     site-packages only, to prove the installed package stands on its own.
+
+PYTHON ?= python3.11
+PYVER  := 3.11
+VENV   := $(CURDIR)/.venv
+PY     := $(VENV)/bin/python
+COLCON := $(VENV)/bin/colcon
+# Rebuilt when requirements.txt is newer than this stamp, or when .venv is gone.
+STAMP  := $(VENV)/.requirements.stamp
+
+INSTALL_BASE := $(CURDIR)/install
+# colcon's default isolated layout: one prefix per package.
+PKG_PREFIX   := $(INSTALL_BASE)/clic_vacc
+INSTALL_SITE := $(PKG_PREFIX)/lib/python$(PYVER)/site-packages
+
+PYTEST_TIMEOUT ?= 900
+PYTEST_ARGS    ?=
+
+# Environment for everything that runs project code.  ROS_LOCALHOST_ONLY is
+# removed, not set: on Jazzy it is deprecated and any value (even 0) makes
+# rcl print two warnings at every node start; ROS_AUTOMATIC_DISCOVERY_RANGE
+# is its replacement.  Tests further give each test its own ROS_DOMAIN_ID
+# (test/conftest.py); the Makefile leaves ROS_DOMAIN_ID as the caller has it.
+RUN_ENV := env -u ROS_LOCALHOST_ONLY \
+	AMENT_PREFIX_PATH=$(PKG_PREFIX):$(VENV) \
+	PYTHONPATH=$(CURDIR):$(INSTALL_SITE) \
+	NUMBA_CACHE_DIR=$(CURDIR)/.numba_cache \
+	ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST \
+	RMW_IMPLEMENTATION=rmw_fastrtps_cpp \
+	MPLBACKEND=Agg \
+	PATH=$(VENV)/bin:$(PATH)
+
+.PHONY: all venv build test demo bench clean env
+
+all: test
+
+venv: $(STAMP)
+
+$(STAMP): requirements.txt
+	@# Recreate the venv if it is missing or its interpreter no longer runs
+	@# (e.g. the base Python it was made from is gone).
+	@if ! $(PY) -c 'import sys' >/dev/null 2>&1; then \
+		echo "creating $(VENV) with $(PYTHON)"; \
+		rm -rf $(VENV); \
+		$(PYTHON) -m venv $(VENV) || { \
+			echo "error: '$(PYTHON) -m venv' failed; on Debian install python3.11-venv (.ci/run does this)" >&2; \
+			exit 1; }; \
+	fi
+	$(PY) -m pip install --disable-pip-version-check --upgrade pip
+	$(PY) -m pip install --disable-pip-version-check -r requirements.txt
+	touch $@
+
+# Runs colcon every time: a full build takes ~2 s, and a prerequisite list
+# could miss new or deleted files.  The build gets no PYTHONPATH, so setup.py
+# only sees the venv, and no AMENT_PREFIX_PATH (colcon warns about prefixes
+# without local_setup files, like .venv).
+# colcon runs setup.py with its own sys.executable, i.e. the shebang of
+# .venv/bin/colcon, so the installed executables get the venv python as
+# their shebang.
+#
+# build/clic_vacc and install/clic_vacc are wiped first: setuptools' build/lib
+# and `setup.py install` never delete files, so a module or entry point
+# removed from the source would otherwise live on in install/ (and, being
+# second on PYTHONPATH, still import).
+build: venv
+	rm -rf build/clic_vacc install/clic_vacc
+	env -u PYTHONPATH -u AMENT_PREFIX_PATH PATH=$(VENV)/bin:$(PATH) \
+		$(COLCON) --log-base log build \
+		--base-paths . --build-base build --install-base install \
+		--event-handlers desktop_notification-
+	@test -x $(PKG_PREFIX)/lib/clic_vacc/linac_sim || \
+		{ echo "error: colcon did not install lib/clic_vacc executables" >&2; exit 1; }
+
+# pytest exit 5 means "no tests collected": treat that as a failure.
+test: build
+	@$(RUN_ENV) $(PY) -m pytest test -ra -p no:cacheprovider \
+		--timeout=$(PYTEST_TIMEOUT) --durations=15 $(PYTEST_ARGS); \
+	rc=$$?; \
+	if [ $$rc -eq 5 ]; then echo "error: pytest collected no tests" >&2; exit 1; fi; \
+	exit $$rc
+
+demo: build
+	$(RUN_ENV) $(PY) -m clic_vacc demo --out out/demo
+
+bench: build
+	@set -e; n=0; for f in bench/*.py; do \
+		[ -e "$$f" ] || continue; \
+		echo "=== $$f"; $(RUN_ENV) $(PY) "$$f"; n=$$((n+1)); \
+	done; echo "ran $$n bench script(s)"
+
+clean:
+	rm -rf build install log
+
+# For an interactive shell with the same environment:  eval "$(make -s env)"
+env:
+	@echo 'unset ROS_LOCALHOST_ONLY'
+	@echo 'export AMENT_PREFIX_PATH=$(PKG_PREFIX):$(VENV)'
+	@echo 'export PYTHONPATH=$(CURDIR):$(INSTALL_SITE)'
+	@echo 'export NUMBA_CACHE_DIR=$(CURDIR)/.numba_cache'
+	@echo 'export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST'
+	@echo 'export RMW_IMPLEMENTATION=rmw_fastrtps_cpp'
+	@echo 'export MPLBACKEND=Agg'
+	@echo 'export PATH=$(VENV)/bin:$$PATH'

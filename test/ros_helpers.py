@@ -1,0 +1,182 @@
+"""Helpers for tests that start clic_vacc executables the way `ros2 run` does.
+
+ros2cli is not available (PyPI ROS wheels), so these helpers reproduce what
+`ros2 run clic_vacc <exe>` does: ament index lookup of the package prefix,
+then <prefix>/lib/clic_vacc/<exe>, which must be an executable file.
+
+Environment layout (kept in step with the Makefile):
+  * AMENT_PREFIX_PATH: the colcon install prefix of clic_vacc first, then the
+    venv prefix (where the ROS wheels put share/ament_index).
+  * PYTHONPATH: source tree first, then the install site-packages.  Tests and
+    the nodes they start import the same (source) code; the install
+    site-packages provide the entry-point metadata the executables need.
+    `installed_only_env()` drops the source tree, for checks that the
+    installed package works on its own.
+"""
+from __future__ import annotations
+
+import contextlib
+import errno
+import fcntl
+import itertools
+import os
+import sys
+from pathlib import Path
+
+PACKAGE = "clic_vacc"
+REPO_ROOT = Path(__file__).resolve().parent.parent
+INSTALL_BASE = REPO_ROOT / "install"
+PYVER = f"{sys.version_info.major}.{sys.version_info.minor}"
+
+# ROS_DOMAIN_ID 1..101: above 101 Fast DDS ports start to collide with the
+# Linux ephemeral port range; 0 is everyone's default, so it is left out.
+DOMAIN_MIN, DOMAIN_MAX = 1, 101
+# Shared by all pytest runs on the machine, so parallel runs (other
+# checkouts, CI) never pick the same domain while both hold it.
+DOMAIN_LOCK_DIR = Path(os.environ.get("CLIC_VACC_DOMAIN_LOCK_DIR", "/tmp/clic_vacc_ros_domains"))
+
+
+class Ros2RunError(RuntimeError):
+    """An executable cannot be resolved the way `ros2 run` would."""
+
+
+def package_prefix_from_layout(install_base: Path = INSTALL_BASE) -> Path:
+    """Prefix colcon installed clic_vacc into (isolated or merged layout)."""
+    layout_file = install_base / ".colcon_install_layout"
+    layout = layout_file.read_text().strip() if layout_file.is_file() else "isolated"
+    return install_base if layout == "merged" else install_base / PACKAGE
+
+
+def install_site_packages(prefix: Path | None = None) -> Path:
+    prefix = prefix or package_prefix_from_layout()
+    return prefix / "lib" / f"python{PYVER}" / "site-packages"
+
+
+def _prepend_unique(value: str | None, *front: str) -> str:
+    parts = [p for p in front]
+    parts += [p for p in (value or "").split(os.pathsep) if p and p not in parts]
+    return os.pathsep.join(parts)
+
+
+def ament_prefix_path(current: str | None = None) -> str:
+    """AMENT_PREFIX_PATH with our install prefix and the venv prefix in front."""
+    return _prepend_unique(current, str(package_prefix_from_layout()), sys.prefix)
+
+
+def base_env(environ: dict | None = None) -> dict:
+    """Environment for project code, independent of ROS_DOMAIN_ID."""
+    env = dict(os.environ if environ is None else environ)
+    env["AMENT_PREFIX_PATH"] = ament_prefix_path(env.get("AMENT_PREFIX_PATH"))
+    env["PYTHONPATH"] = _prepend_unique(
+        env.get("PYTHONPATH"), str(REPO_ROOT), str(install_site_packages()))
+    env.setdefault("NUMBA_CACHE_DIR", str(REPO_ROOT / ".numba_cache"))
+    env["RMW_IMPLEMENTATION"] = "rmw_fastrtps_cpp"
+    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    # Deprecated on Jazzy; any value (even 0) makes rcl print two warnings at
+    # every node start, and 1 makes it ignore the discovery range above.
+    env.pop("ROS_LOCALHOST_ONLY", None)
+    env["MPLBACKEND"] = "Agg"
+    # So a test reading a node's stdout sees lines as they are printed.
+    env["PYTHONUNBUFFERED"] = "1"
+    return env
+
+
+def installed_only_env(env: dict) -> dict:
+    """Copy of env whose PYTHONPATH has the install site-packages but not the
+    source tree, like a shell that sourced install/setup.bash."""
+    out = dict(env)
+    repo = str(REPO_ROOT)
+    parts = [p for p in out.get("PYTHONPATH", "").split(os.pathsep)
+             if p and os.path.realpath(p) != os.path.realpath(repo)]
+    out["PYTHONPATH"] = _prepend_unique(os.pathsep.join(parts), str(install_site_packages()))
+    return out
+
+
+def ros2_run_path(executable: str, package: str = PACKAGE) -> Path:
+    """Resolve `ros2 run <package> <executable>` to a path, or raise Ros2RunError.
+
+    Uses the AMENT_PREFIX_PATH of this process (conftest puts the install
+    prefix on it).
+    """
+    from ament_index_python.packages import PackageNotFoundError, get_package_prefix
+
+    try:
+        prefix = Path(get_package_prefix(package))
+    except PackageNotFoundError as exc:
+        raise Ros2RunError(
+            f"package {package!r} not found in the ament index; "
+            f"AMENT_PREFIX_PATH={os.environ.get('AMENT_PREFIX_PATH', '')!r}. "
+            f"Run `make build` (colcon) first.") from exc
+    lib_dir = prefix / "lib" / package
+    path = lib_dir / executable
+    if not path.is_file():
+        found = sorted(p.name for p in lib_dir.iterdir()) if lib_dir.is_dir() else []
+        raise Ros2RunError(
+            f"no executable {executable!r} for package {package!r}: {path} is not a file "
+            f"(prefix {prefix}; {lib_dir} has {found or 'nothing'}). "
+            f"Is it a console_script in setup.py, and was `make build` run?")
+    if not os.access(path, os.X_OK):
+        raise Ros2RunError(f"{path} exists but is not executable (mode {oct(path.stat().st_mode)})")
+    return path
+
+
+def shebang_interpreter(path: Path) -> str:
+    """Interpreter named on the script's #! line."""
+    with open(path, "rb") as fh:
+        first = fh.readline().decode(errors="replace").strip()
+    if not first.startswith("#!"):
+        raise Ros2RunError(f"{path} has no #! line: {first!r}")
+    return first[2:].strip().split()[0]
+
+
+class DomainLease:
+    """Holds an flock on <lock dir>/<id>.lock; the id is ours while held.
+
+    flock dies with the process, so a crashed run never leaks an id.
+    """
+
+    _counter = itertools.count()
+
+    def __init__(self, lock_dir: Path = DOMAIN_LOCK_DIR):
+        self.lock_dir = Path(lock_dir)
+        self.domain_id: int | None = None
+        self._fh = None
+
+    def acquire(self) -> int:
+        self.lock_dir.mkdir(parents=True, exist_ok=True)
+        with contextlib.suppress(PermissionError):
+            os.chmod(self.lock_dir, 0o1777)  # other users' runs can lock too
+        span = DOMAIN_MAX - DOMAIN_MIN + 1
+        # Start from pid + counter so concurrent runs start far apart and
+        # successive tests in one run do not reuse a just-freed id (its DDS
+        # participants may still be announcing themselves for a moment).
+        start = (os.getpid() * 7 + next(self._counter)) % span
+        for i in range(span):
+            candidate = DOMAIN_MIN + (start + i) % span
+            fh = open(self.lock_dir / f"{candidate}.lock", "a+")
+            try:
+                fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError as exc:
+                fh.close()
+                if exc.errno in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
+                    continue
+                raise
+            fh.seek(0)
+            fh.truncate()
+            fh.write(f"{os.getpid()}\n")
+            fh.flush()
+            self._fh, self.domain_id = fh, candidate
+            return candidate
+        raise RuntimeError(f"all ROS domain ids {DOMAIN_MIN}..{DOMAIN_MAX} are locked under {self.lock_dir}")
+
+    def release(self) -> None:
+        if self._fh is not None:
+            fcntl.flock(self._fh, fcntl.LOCK_UN)
+            self._fh.close()
+            self._fh = None
+
+    def __enter__(self) -> int:
+        return self.acquire()
+
+    def __exit__(self, *exc) -> None:
+        self.release()
