@@ -17,8 +17,9 @@ What a file contains (see docs/mcap_format.md for the full description):
 * Messages: CDR bytes exactly as rclpy's ``serialize_message`` / a raw
   subscription produce them, log_time = receive time, publish_time = send
   time, both in ns.
-* A Metadata record named ``rosbag2`` holding ``serialized_metadata`` (the
-  rosbag2 BagMetadata YAML, version 9, ``ros_distro: jazzy``).
+* Metadata records named ``rosbag2`` holding ``serialized_metadata`` (the
+  rosbag2 BagMetadata YAML, version 9, ``ros_distro: jazzy``): one at the
+  start, the complete one at close (rosbag2 does the same; the last wins).
 * On close: DataEnd and a summary section with repeated schemas/channels,
   Statistics, chunk indexes, message indexes (after every chunk), metadata
   index and summary offsets, so ``ros2 bag info/play`` read a bare ``.mcap``.
@@ -39,7 +40,7 @@ from dataclasses import dataclass, field
 from typing import Any, Iterable, Iterator, NamedTuple, Optional, Sequence, Union
 
 import yaml
-from mcap.exceptions import EndOfFile
+from mcap.exceptions import EndOfFile, InvalidMagic
 from mcap.reader import make_reader
 from mcap.records import Channel, Chunk, DataEnd, Footer, Header, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader, breakup_chunk
@@ -226,11 +227,11 @@ class Ros2McapWriter:
         self._last_flush = time.monotonic()
         self._closed = False
         self._writer.start(profile=PROFILE, library=LIBRARY)
-        # rosbag2 writes its metadata record only at close, so a file cut by a
-        # crash has none, and rosbag2 then assumes metadata version 8 (integer
-        # QoS enums) and fails on the version-9 strings in the channels.  An
-        # early record (no topics yet) avoids that; the final one written by
-        # close() follows it and wins, as rosbag2 reads them in file order.
+        # Like rosbag2's SequentialWriter, which calls update_metadata() right
+        # after opening and again before closing: readers take the last
+        # "rosbag2" record.  The early one also matters after a crash: without
+        # any, rosbag2 assumes metadata version 8 (integer QoS enums) and
+        # cannot parse the version-9 strings in the channel metadata.
         self._write_rosbag2_metadata()
         self._file.flush()
 
@@ -289,8 +290,8 @@ class Ros2McapWriter:
             if topic in self._topics:
                 info = self._topics[topic]
                 if info.type_name != type_name:
-                    raise ValueError(
-                        f"topic {topic!r} already logged with type {info.type_name}, not {type_name}")
+                    raise ValueError(f"topic {topic!r} already logged with type "
+                                     f"{info.type_name}, not {type_name}")
                 return info.channel_id
             if isinstance(qos_profiles, str):
                 qos_yaml = qos_profiles
@@ -312,7 +313,8 @@ class Ros2McapWriter:
                 # Same two keys, same meaning, as rosbag2_storage_mcap.
                 metadata={"offered_qos_profiles": qos_yaml, "topic_type_hash": type_hash or ""},
             )
-            self._topics[topic] = _TopicInfo(channel_id, type_name, type_hash or "", qos_list, qos_yaml)
+            self._topics[topic] = _TopicInfo(channel_id, type_name, type_hash or "",
+                                             qos_list, qos_yaml)
             return channel_id
 
     def write(
@@ -506,6 +508,7 @@ class _ScanResult:
     error: Optional[str] = None       # why the scan stopped early
     good_offset: int = 0              # bytes of the file read successfully
     chunks: int = 0                   # complete, CRC-valid chunks read
+    messages: int = 0                 # messages yielded by read_log
 
 
 def _scan_records(path: str, result: _ScanResult) -> Iterator[Any]:
@@ -524,6 +527,8 @@ def _scan_records(path: str, result: _ScanResult) -> Iterator[Any]:
                          if isinstance(record, Chunk) else None)
             except StopIteration:
                 return
+            except InvalidMagic:
+                raise  # not an MCAP file at all (a truncated one still has its magic)
             except Exception as exc:  # any damage: keep what was read so far
                 result.error = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
                 return
@@ -547,15 +552,27 @@ def read_log(
     Works on complete files and on files cut short by a crash: messages of all
     complete chunks are yielded, then a warning is logged naming the offset
     where reading stopped.  Reads sequentially and never uses the summary, so
-    a missing or damaged summary does not matter.
+    a missing or damaged summary does not matter.  Raises
+    ``mcap.exceptions.InvalidMagic`` if the file is not MCAP at all.
     """
     path = os.fspath(path)
     wanted = None if topics is None else set(topics)
     schemas: dict[int, Schema] = {}
     channels: dict[int, Channel] = {}
     result = _ScanResult()
-    count = 0
-    for record in _scan_records(path, result):
+    records = _scan_records(path, result)
+    try:
+        yield from _messages(records, wanted, schemas, channels, result)
+    finally:
+        records.close()  # closes the file now, also when the caller stops early
+    if result.error is not None:
+        _log.warning("%s is truncated or damaged (%s); recovered %d messages "
+                     "from its first %d bytes", path, result.error, result.messages,
+                     result.good_offset)
+
+
+def _messages(records, wanted, schemas, channels, result) -> Iterator[LogMessage]:
+    for record in records:
         if isinstance(record, Message):
             channel = channels.get(record.channel_id)
             if channel is None:
@@ -563,7 +580,7 @@ def read_log(
             if wanted is not None and channel.topic not in wanted:
                 continue
             schema = schemas.get(channel.schema_id)
-            count += 1
+            result.messages += 1
             yield LogMessage(channel.topic, schema.name if schema else "",
                              record.data, record.log_time, dict(channel.metadata))
         elif isinstance(record, Channel):
@@ -571,10 +588,7 @@ def read_log(
         elif isinstance(record, Schema):
             schemas[record.id] = record
         elif isinstance(record, DataEnd):
-            break  # the summary section repeats records but has no messages
-    if result.error is not None:
-        _log.warning("%s is truncated or damaged (%s); recovered %d messages "
-                     "from its first %d bytes", path, result.error, count, result.good_offset)
+            return  # the summary section repeats records but has no messages
 
 
 def read_rosbag2_metadata(path: Union[str, os.PathLike]) -> Optional[dict]:
@@ -582,8 +596,20 @@ def read_rosbag2_metadata(path: Union[str, os.PathLike]) -> Optional[dict]:
 
     None if the file has none (e.g. not written by rosbag2 or by us).
     """
+    path = os.fspath(path)
     last = None
-    for record in _scan_records(os.fspath(path), _ScanResult()):
+    try:  # complete file: the metadata index points at the records
+        with open(path, "rb") as fh:
+            reader = make_reader(fh)
+            if reader.get_summary() is not None:
+                for meta in reader.iter_metadata():
+                    text = meta.metadata.get("serialized_metadata")
+                    if meta.name == ROSBAG2_METADATA_NAME and text:
+                        last = yaml.safe_load(text)
+                return last
+    except Exception:
+        pass  # no readable summary: scan
+    for record in _scan_records(path, _ScanResult()):
         if isinstance(record, Metadata) and record.name == ROSBAG2_METADATA_NAME:
             text = record.metadata.get("serialized_metadata")
             if text:
@@ -638,9 +664,9 @@ def log_summary(path: Union[str, os.PathLike]) -> LogSummary:
                 stats = summary.statistics
                 distro = None
                 for meta in reader.iter_metadata():
-                    if meta.name == ROSBAG2_METADATA_NAME and meta.metadata.get("serialized_metadata"):
-                        distro = (yaml.safe_load(meta.metadata["serialized_metadata"]) or {}).get(
-                            "ros_distro", distro)
+                    text = meta.metadata.get("serialized_metadata")
+                    if meta.name == ROSBAG2_METADATA_NAME and text:
+                        distro = (yaml.safe_load(text) or {}).get("ros_distro", distro)
                 topics = {}
                 for cid, ch in summary.channels.items():
                     schema = summary.schemas.get(ch.schema_id)

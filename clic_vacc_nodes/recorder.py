@@ -1,0 +1,278 @@
+"""MCAP recorder node: ``ros2 bag record`` (MCAP storage) for clic_vacc.
+
+Records a list of topics, or every topic it discovers (``--all``), into one
+rosbag2-compatible MCAP file per run (see ``clic_vacc.mcap_log`` and
+docs/mcap_format.md)::
+
+    recorder --all --log-dir out/logs                # out/logs/clic_vacc_<YYYYmmdd_HHMMSS>.mcap
+    recorder -o run.mcap --topics /clic/bpm /clic/layout
+
+Behaviour follows rosbag2's recorder:
+
+* Discovery polls the ROS graph every 0.5 s; a topic is subscribed once it has
+  at least one publisher (its offered QoS is needed to choose ours).
+* Subscriptions are raw (``raw=True``): the CDR bytes are logged untouched,
+  never deserialized.
+* Requested QoS adapts to the offers: best effort if any publisher is best
+  effort, transient_local if all publishers are (so latched messages already
+  published are received), see ``ros_schema.recording_qos``.
+* The publishers' offered QoS profiles and the type hash go into the channel
+  metadata, so replay can offer the same QoS.
+* SIGINT/SIGTERM end the recording cleanly: the file is closed with its
+  summary.  A crash loses at most about one flush interval (1 s).
+
+The node can also be embedded, e.g. in a simulator process::
+
+    rec = McapRecorder(output="run.mcap", topics=["/clic/bpm"])
+    executor.add_node(rec)
+    ...
+    rec.close()          # or rec.destroy_node()
+"""
+from __future__ import annotations
+
+import argparse
+import datetime
+import os
+import re
+import sys
+from typing import Iterable, Optional, Sequence
+
+import rclpy
+import rclpy.utilities
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.topic_or_service_is_hidden import topic_or_service_is_hidden
+
+from clic_vacc.mcap_log import DEFAULT_CHUNK_SIZE, DEFAULT_FLUSH_INTERVAL_S, Ros2McapWriter
+from clic_vacc_nodes import ros_schema
+
+__all__ = ["McapRecorder", "default_log_path", "main"]
+
+# Subscription queue depth.  rosbag2 uses 10; a Python callback can fall
+# behind a burst, and with keep_last a full queue drops the oldest samples,
+# so we keep more.  Memory is only used while the recorder lags.
+DEFAULT_QUEUE_DEPTH = 1000
+DISCOVERY_PERIOD_S = 0.5
+_SEQ_UNSUPPORTED = (1 << 64) - 1  # RMW_MESSAGE_INFO_SEQUENCE_NUMBER_UNSUPPORTED
+
+
+def default_log_path(log_dir: str = ".", prefix: str = "clic_vacc",
+                     now: Optional[datetime.datetime] = None) -> str:
+    """``<log_dir>/<prefix>_<YYYYmmdd_HHMMSS>.mcap``; a suffix ``_1``, ``_2``...
+    is added if that file already exists (two runs in the same second)."""
+    now = now or datetime.datetime.now()
+    base = os.path.join(log_dir, f"{prefix}_{now:%Y%m%d_%H%M%S}")
+    path, n = base + ".mcap", 0
+    while os.path.exists(path):
+        n += 1
+        path = f"{base}_{n}.mcap"
+    return path
+
+
+class McapRecorder(Node):
+    """Node that records topics to one MCAP file.
+
+    :param output: file to write; default ``default_log_path(log_dir, prefix)``.
+    :param topics: topics to record (relative names are resolved against the
+        node's namespace).  Ignored if ``all_topics``.
+    :param all_topics: record every discovered topic (``ros2 bag record -a``).
+    :param exclude: regexes; topics fully matching one are not recorded.
+    :param include_hidden: with ``all_topics``, also hidden topics (``/_x``).
+    :param queue_depth: subscription history depth.
+    :param discovery_period_s: graph polling period.
+    :param chunk_size, compression, flush_interval_s: passed to Ros2McapWriter.
+    :param node_name, node_kwargs: for ``rclpy.node.Node`` (e.g. ``context=``,
+        ``namespace=``, ``parameter_overrides=``).
+    """
+
+    def __init__(
+        self,
+        output: Optional[str] = None,
+        *,
+        topics: Iterable[str] = (),
+        all_topics: bool = False,
+        exclude: Iterable[str] = (),
+        include_hidden: bool = False,
+        log_dir: str = ".",
+        prefix: str = "clic_vacc",
+        queue_depth: int = DEFAULT_QUEUE_DEPTH,
+        discovery_period_s: float = DISCOVERY_PERIOD_S,
+        chunk_size: int = DEFAULT_CHUNK_SIZE,
+        compression: str = "zstd",
+        flush_interval_s: float = DEFAULT_FLUSH_INTERVAL_S,
+        node_name: str = "mcap_recorder",
+        **node_kwargs,
+    ):
+        super().__init__(node_name, **node_kwargs)
+        topics = list(topics)
+        if not all_topics and not topics:
+            raise ValueError("give topics to record or all_topics=True")
+        self.all_topics = all_topics
+        self.requested_topics = [self.resolve_topic_name(t) for t in topics]
+        self.include_hidden = include_hidden
+        self.queue_depth = int(queue_depth)
+        self._exclude = [re.compile(x) for x in exclude]
+        if output is None:
+            os.makedirs(log_dir or ".", exist_ok=True)
+            output = default_log_path(log_dir or ".", prefix)
+        else:
+            parent = os.path.dirname(os.path.abspath(output))
+            os.makedirs(parent, exist_ok=True)
+        self.path = output
+        self._writer = Ros2McapWriter(output, chunk_size=chunk_size, compression=compression,
+                                      flush_interval_s=flush_interval_s)
+        self._recording_subs: dict[str, object] = {}
+        self._warned: set[str] = set()
+        self.get_logger().info(f"recording to {self.path}")
+        self._discover()  # at once: topics already up are not delayed 0.5 s
+        self._discovery_timer = self.create_timer(discovery_period_s, self._discover)
+        # Also flushes when messages stop coming (writer flushes only on write).
+        if flush_interval_s:
+            self._flush_timer = self.create_timer(
+                min(flush_interval_s, 0.25), self._writer.flush_if_due)
+
+    # -- public ----------------------------------------------------------
+    @property
+    def recorded_topics(self) -> dict[str, str]:
+        """topic -> type of the topics subscribed so far."""
+        return self._writer.topics
+
+    @property
+    def message_count(self) -> int:
+        return self._writer.message_count
+
+    def close(self) -> None:
+        """Stop recording and close the file (summary written). Idempotent."""
+        for sub in list(self._recording_subs.values()):
+            try:
+                self.destroy_subscription(sub)
+            except Exception:
+                pass  # context may already be shut down (signal)
+        self._recording_subs.clear()
+        self._writer.close()
+
+    def destroy_node(self):
+        self.close()
+        return super().destroy_node()
+
+    # -- discovery -------------------------------------------------------
+    def _wanted(self, topic: str) -> bool:
+        if any(rx.fullmatch(topic) for rx in self._exclude):
+            return False
+        if self.all_topics:
+            return self.include_hidden or not topic_or_service_is_hidden(topic)
+        return topic in self.requested_topics
+
+    def _warn_once(self, key: str, text: str) -> None:
+        if key not in self._warned:
+            self._warned.add(key)
+            self.get_logger().warning(text)
+
+    def _discover(self) -> None:
+        if self._writer.closed:
+            return
+        for topic, types in self.get_topic_names_and_types():
+            if topic in self._recording_subs or not self._wanted(topic):
+                continue
+            if len(types) != 1:
+                self._warn_once(topic, f"not recording {topic}: several types {types}")
+                continue
+            publishers = self.get_publishers_info_by_topic(topic)
+            if not publishers:
+                continue  # only subscribers so far: no offered QoS to adapt to
+            try:
+                self._subscribe(topic, types[0], publishers)
+            except Exception as exc:  # one bad topic must not stop the others
+                self._warn_once(topic, f"not recording {topic} ({types[0]}): {exc}")
+
+    def _subscribe(self, topic: str, type_name: str, publishers: Sequence) -> None:
+        msg_type = ros_schema.import_message_type(type_name)
+        encoding, definition = ros_schema.message_schema(type_name)
+        # The hash the publisher's RMW reports is what rosbag2 records; the
+        # installed .json gives the same for the same type version.
+        reported = str(publishers[0].topic_type_hash or "")
+        type_hash = reported if reported.startswith("RIHS01_") else ros_schema.type_hash(type_name)
+        offered = [ros_schema.qos_to_dict(p.qos_profile) for p in publishers]
+        qos = ros_schema.recording_qos([p.qos_profile for p in publishers], depth=self.queue_depth)
+        self._writer.add_topic(topic, type_name, definition, type_hash, offered,
+                               schema_encoding=encoding)
+
+        def callback(data: bytes, info: dict, _topic=topic) -> None:
+            self._on_message(_topic, data, info)
+
+        self._recording_subs[topic] = self.create_subscription(
+            msg_type, topic, callback, qos, raw=True)
+        self.get_logger().info(
+            f"recording {topic} [{type_name}] ({qos.reliability.short_key}, "
+            f"{qos.durability.short_key}; {len(publishers)} publisher(s))")
+
+    def _on_message(self, topic: str, data: bytes, info: dict) -> None:
+        if self._writer.closed:
+            return
+        # log_time: the node's clock at reception (sim time with
+        # use_sim_time), publish_time: the publisher's source timestamp.
+        now = self.get_clock().now().nanoseconds
+        sent = info.get("source_timestamp") if isinstance(info, dict) else None
+        seq = info.get("publication_sequence_number") if isinstance(info, dict) else None
+        if seq is None or seq == _SEQ_UNSUPPORTED:
+            seq = 0
+        self._writer.write(topic, data, now, publish_time_ns=sent or now, sequence=seq)
+
+
+def _parse_args(argv: Sequence[str]) -> argparse.Namespace:
+    ap = argparse.ArgumentParser(
+        prog="recorder",
+        description="Record ROS 2 topics to a rosbag2-compatible MCAP file.")
+    ap.add_argument("-o", "--output", help="output .mcap file "
+                    "(default: <log-dir>/<prefix>_<YYYYmmdd_HHMMSS>.mcap)")
+    sel = ap.add_mutually_exclusive_group(required=True)
+    sel.add_argument("--topics", nargs="+", metavar="TOPIC", help="topics to record")
+    sel.add_argument("-a", "--all", action="store_true", help="record all topics")
+    ap.add_argument("--exclude", nargs="+", default=[], metavar="REGEX",
+                    help="do not record topics fully matching these regexes")
+    ap.add_argument("--include-hidden-topics", action="store_true",
+                    help="with --all, also record hidden topics")
+    ap.add_argument("--log-dir", default=".", help="directory for the default file name")
+    ap.add_argument("--prefix", default="clic_vacc", help="file name prefix (default clic_vacc)")
+    ap.add_argument("--compression", choices=["zstd", "lz4", "none"], default="zstd")
+    ap.add_argument("--chunk-size", type=int, default=DEFAULT_CHUNK_SIZE,
+                    help="uncompressed chunk size in bytes")
+    ap.add_argument("--flush-interval", type=float, default=DEFAULT_FLUSH_INTERVAL_S,
+                    help="write the open chunk at least this often, seconds (0 = only by size)")
+    ap.add_argument("--queue-depth", type=int, default=DEFAULT_QUEUE_DEPTH)
+    return ap.parse_args(list(argv))
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    argv = list(sys.argv if argv is None else argv)
+    args = _parse_args(rclpy.utilities.remove_ros_args(argv)[1:])
+    # rclpy's default signal handlers turn SIGINT and SIGTERM into a context
+    # shutdown, which makes spin() raise ExternalShutdownException.
+    rclpy.init(args=argv)
+    node = None
+    try:
+        node = McapRecorder(
+            args.output, topics=args.topics or (), all_topics=args.all,
+            exclude=args.exclude, include_hidden=args.include_hidden_topics,
+            log_dir=args.log_dir, prefix=args.prefix, queue_depth=args.queue_depth,
+            chunk_size=args.chunk_size, compression=args.compression,
+            flush_interval_s=args.flush_interval)
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            # Close the file first: it needs no ROS, and must happen even if
+            # tearing down the node fails after a signal.
+            node.close()
+            print(f"recorder: wrote {node.message_count} messages to {node.path}", flush=True)
+            try:
+                node.destroy_node()
+            except Exception:
+                pass
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

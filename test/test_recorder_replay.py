@@ -1,0 +1,394 @@
+"""Recorder and replay nodes: QoS rules, in-process embedding, end to end.
+
+Every test that talks ROS gets its own ROS_DOMAIN_ID (isolated_ros_env) and
+its own rclpy Context, so it cannot see or disturb other tests' nodes.
+"""
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+import yaml
+
+from clic_vacc.mcap_log import log_summary, read_log, read_rosbag2_metadata
+from clic_vacc_nodes import ros_schema
+
+INFINITE = {"sec": 9223372036, "nsec": 854775807}
+
+
+# ---------------------------------------------------------------------------
+# QoS conversion and adaptation (no ROS graph needed)
+# ---------------------------------------------------------------------------
+
+def _profiles():
+    from rclpy.duration import Duration
+    from rclpy.qos import (DurabilityPolicy, HistoryPolicy, LivelinessPolicy, QoSProfile,
+                           ReliabilityPolicy, qos_profile_sensor_data, qos_profile_services_default,
+                           qos_profile_system_default)
+
+    return [
+        QoSProfile(depth=10),
+        qos_profile_sensor_data,
+        qos_profile_services_default,
+        qos_profile_system_default,
+        QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                   durability=DurabilityPolicy.TRANSIENT_LOCAL),
+        QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.BEST_EFFORT,
+                   deadline=Duration(seconds=1, nanoseconds=5),
+                   lifespan=Duration(nanoseconds=0x7FFF_FFFF_FFFF_FFFF),
+                   liveliness=LivelinessPolicy.MANUAL_BY_TOPIC,
+                   liveliness_lease_duration=Duration(seconds=3)),
+    ]
+
+
+def test_qos_dict_roundtrip():
+    for qos in _profiles():
+        d = ros_schema.qos_to_dict(qos)
+        assert list(d) == ["history", "depth", "reliability", "durability", "deadline",
+                           "lifespan", "liveliness", "liveliness_lease_duration",
+                           "avoid_ros_namespace_conventions"]
+        assert ros_schema.qos_from_dict(d) == qos
+        assert ros_schema.qos_from_dict(yaml.safe_load(yaml.safe_dump(d))) == qos
+    last = ros_schema.qos_to_dict(_profiles()[-1])
+    assert last["history"] == "keep_all" and last["liveliness"] == "manual_by_topic"
+    assert last["deadline"] == {"sec": 1, "nsec": 5}
+    assert last["lifespan"] == INFINITE  # RMW_DURATION_INFINITE as rosbag2 writes it
+
+
+def test_qos_from_dict_accepts_old_and_legacy_values():
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, ReliabilityPolicy
+
+    v8 = {"history": 3, "depth": 0, "reliability": 2, "durability": 1,
+          "deadline": {"sec": 2147483647, "nsec": 4294967295},  # Fast DDS Foxy "infinity"
+          "lifespan": {"sec": 0, "nsec": 0}, "liveliness": 1,
+          "liveliness_lease_duration": INFINITE, "avoid_ros_namespace_conventions": False}
+    q = ros_schema.qos_from_dict(v8)
+    assert q.history == HistoryPolicy.UNKNOWN
+    assert q.reliability == ReliabilityPolicy.BEST_EFFORT
+    assert q.durability == DurabilityPolicy.TRANSIENT_LOCAL
+    assert q.deadline.nanoseconds == 0x7FFF_FFFF_FFFF_FFFF
+
+
+def test_recording_and_playback_qos_rules():
+    from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy,
+                           qos_profile_sensor_data)
+
+    reliable = QoSProfile(depth=10)
+    latched = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    rq = ros_schema.recording_qos
+    assert rq([reliable]).reliability == ReliabilityPolicy.RELIABLE
+    assert rq([reliable, qos_profile_sensor_data]).reliability == ReliabilityPolicy.BEST_EFFORT
+    assert rq([latched]).durability == DurabilityPolicy.TRANSIENT_LOCAL
+    assert rq([latched, reliable]).durability == DurabilityPolicy.VOLATILE
+    assert rq([reliable], depth=123).depth == 123
+
+    # publishers report history "unknown", depth 0: playback resets history
+    offered = ros_schema.qos_to_dict(latched)
+    offered.update(history="unknown", depth=0)
+    pq = ros_schema.playback_qos([offered, offered])
+    assert (pq.history, pq.depth) == (HistoryPolicy.KEEP_LAST, 10)
+    assert pq.durability == DurabilityPolicy.TRANSIENT_LOCAL
+    mixed = ros_schema.playback_qos([offered, ros_schema.qos_to_dict(qos_profile_sensor_data)])
+    assert mixed.reliability == ReliabilityPolicy.RELIABLE
+    assert mixed.durability == DurabilityPolicy.VOLATILE
+    assert ros_schema.playback_qos([]).reliability == ReliabilityPolicy.RELIABLE
+
+
+# ---------------------------------------------------------------------------
+# ROS helpers
+# ---------------------------------------------------------------------------
+
+BPM = "/clic/bpm"          # best effort, sensor-data QoS
+LAYOUT = "/clic/layout"    # reliable, transient_local (latched)
+
+
+@pytest.fixture
+def ros_context(isolated_ros_env):
+    """A private rclpy Context in this test's domain (no signal handlers, so
+    pytest keeps its own)."""
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.signals import SignalHandlerOptions
+
+    ctx = Context()
+    rclpy.init(context=ctx, signal_handler_options=SignalHandlerOptions.NO)
+    yield ctx
+    rclpy.try_shutdown(context=ctx)
+
+
+def _bpm_msg(i):
+    from std_msgs.msg import Float64MultiArray
+
+    return Float64MultiArray(data=[float(i), 1e-6 * i, -2.5])
+
+
+def _layout_msg(i):
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+
+    msg = DiagnosticArray()
+    msg.header.frame_id = "layout"
+    msg.header.stamp.sec = i
+    msg.status = [DiagnosticStatus(name=f"girder_{i}", hardware_id="g",
+                                   values=[KeyValue(key="offset_um", value=str(10 * i))])]
+    return msg
+
+
+def _qos(kind, depth=10):
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+
+    if kind == "bpm":
+        return qos_profile_sensor_data
+    return QoSProfile(depth=depth, reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+
+def _wait(pred, timeout, what, step=None):
+    deadline = time.monotonic() + timeout
+    while not pred():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+        if step:
+            step()
+        else:
+            time.sleep(0.02)
+
+
+def _spin_until(executor, pred, timeout, what):
+    _wait(pred, timeout, what, step=lambda: executor.spin_once(timeout_sec=0.02))
+
+
+# ---------------------------------------------------------------------------
+# in-process: the recorder embedded in another program
+# ---------------------------------------------------------------------------
+
+def test_recorder_in_process_all_topics(tmp_path, ros_context):
+    """McapRecorder(all_topics=True) in a program's own executor: discovers
+    topics by polling, adapts QoS, records offered QoS and type hash."""
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.serialization import deserialize_message
+    from std_msgs.msg import Float64MultiArray
+
+    from clic_vacc_nodes.recorder import McapRecorder
+
+    talker = rclpy.create_node("talker", context=ros_context)
+    pub = talker.create_publisher(Float64MultiArray, BPM, _qos("bpm"))
+    rec = McapRecorder(log_dir=str(tmp_path / "logs"), prefix="unit", all_topics=True,
+                       exclude=["/rosout", "/parameter_events"], discovery_period_s=0.1,
+                       context=ros_context)
+    assert rec.path.startswith(str(tmp_path / "logs" / "unit_")) and rec.path.endswith(".mcap")
+    executor = SingleThreadedExecutor(context=ros_context)
+    executor.add_node(rec)
+    executor.add_node(talker)
+    try:
+        _spin_until(executor, lambda: BPM in rec.recorded_topics, 10, "recorder to subscribe")
+        _spin_until(executor, lambda: pub.get_subscription_count() > 0, 10, "match")
+        time.sleep(0.2)  # let the subscriber side of discovery finish too
+        for i in range(10):
+            pub.publish(_bpm_msg(i))
+            executor.spin_once(timeout_sec=0.01)
+        _spin_until(executor, lambda: rec.message_count >= 10, 10, "10 messages recorded")
+        assert set(rec.recorded_topics) == {BPM}  # excluded and hidden topics are not recorded
+    finally:
+        executor.shutdown()
+        rec.destroy_node()  # closes the file
+        info = talker.get_publishers_info_by_topic(BPM)
+        talker.destroy_node()
+    s = log_summary(rec.path)
+    assert s.complete and s.topics[BPM].message_count == 10
+    meta = s.topics[BPM].channel_metadata
+    assert meta["topic_type_hash"] == str(info[0].topic_type_hash)
+    offered = yaml.safe_load(meta["offered_qos_profiles"])
+    assert len(offered) == 1
+    assert offered[0]["reliability"] == "best_effort" and offered[0]["durability"] == "volatile"
+    assert offered[0]["deadline"] == INFINITE  # as the RMW reports it for the publisher
+    got = [m.data for m in read_log(rec.path)]
+    assert [deserialize_message(d, Float64MultiArray) for d in got] == \
+        [_bpm_msg(i) for i in range(10)]
+
+
+# ---------------------------------------------------------------------------
+# end to end: recorder and replay as processes
+# ---------------------------------------------------------------------------
+
+def _start(args, env, cwd):
+    return subprocess.Popen([sys.executable, "-m", *args], env=env, cwd=cwd,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def _finish(proc, sig=None, timeout=20):
+    if sig is not None and proc.poll() is None:
+        proc.send_signal(sig)
+    try:
+        out, _ = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, _ = proc.communicate()
+        raise AssertionError(f"process did not exit; output:\n{out}")
+    return out
+
+
+def test_record_then_replay_end_to_end(tmp_path, isolated_ros_env, ros_context):
+    """talker -> recorder process -> .mcap -> replay process -> listener.
+
+    /clic/bpm is best effort (sensor-data QoS); /clic/layout is reliable and
+    transient_local, and 3 of its messages are published *before* the
+    recorder starts, so only the latched history brings them in.  The
+    listener must get both sequences back byte for byte, in order.
+    """
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.serialization import deserialize_message
+    from std_msgs.msg import Float64MultiArray
+
+    n_bpm, n_layout_early, n_layout_late = 30, 3, 2
+    log = tmp_path / "e2e.mcap"
+    executor = SingleThreadedExecutor(context=ros_context)
+    talker = rclpy.create_node("talker", context=ros_context)
+    executor.add_node(talker)
+    bpm_pub = talker.create_publisher(Float64MultiArray, BPM, _qos("bpm"))
+    layout_pub = talker.create_publisher(DiagnosticArray, LAYOUT, _qos("layout"))
+    for i in range(n_layout_early):
+        layout_pub.publish(_layout_msg(i))
+
+    rec = _start(["clic_vacc_nodes.recorder", "-o", str(log), "--topics", BPM, LAYOUT],
+                 isolated_ros_env, tmp_path)
+    try:
+        _spin_until(executor, lambda: bpm_pub.get_subscription_count() > 0
+                    and layout_pub.get_subscription_count() > 0, 30, "recorder subscriptions")
+        time.sleep(0.3)  # discovery is two-sided: let the recorder match us too
+        for i in range(n_bpm):
+            bpm_pub.publish(_bpm_msg(i))
+            if i == 10:
+                for j in range(n_layout_late):
+                    layout_pub.publish(_layout_msg(n_layout_early + j))
+            time.sleep(0.005)
+        time.sleep(0.5)  # delivery to the recorder
+    finally:
+        out = _finish(rec, signal.SIGINT)
+    assert rec.returncode == 0, out
+    executor.remove_node(talker)
+    talker.destroy_node()  # its latched history must not reach the listener
+
+    # the log: complete, every message in order, QoS and hash recorded
+    s = log_summary(log)
+    assert s.complete, out
+    assert s.topics[BPM].message_count == n_bpm, out
+    assert s.topics[LAYOUT].message_count == n_layout_early + n_layout_late, out
+    recorded = {BPM: [], LAYOUT: []}
+    for m in read_log(log):
+        recorded[m.topic].append(m.data)
+    assert [deserialize_message(d, Float64MultiArray) for d in recorded[BPM]] == \
+        [_bpm_msg(i) for i in range(n_bpm)]
+    assert [deserialize_message(d, DiagnosticArray) for d in recorded[LAYOUT]] == \
+        [_layout_msg(i) for i in range(n_layout_early + n_layout_late)]
+    offered = {t: yaml.safe_load(i.channel_metadata["offered_qos_profiles"])[0]
+               for t, i in s.topics.items()}
+    assert offered[BPM]["reliability"] == "best_effort"
+    assert offered[LAYOUT]["reliability"] == "reliable"
+    assert offered[LAYOUT]["durability"] == "transient_local"
+    assert read_rosbag2_metadata(log)["message_count"] == n_bpm + n_layout_early + n_layout_late
+
+    # replay into a listener with matching QoS
+    listener = rclpy.create_node("listener", context=ros_context)
+    executor.add_node(listener)
+    heard = {BPM: [], LAYOUT: []}
+    listener.create_subscription(Float64MultiArray, BPM, heard[BPM].append, _qos("bpm"), raw=True)
+    listener.create_subscription(DiagnosticArray, LAYOUT, heard[LAYOUT].append,
+                                 _qos("layout", depth=100), raw=True)
+    rep = _start(["clic_vacc_nodes.replay", str(log), "--rate", "2", "--wait-subscribers", "20"],
+                 isolated_ros_env, tmp_path)
+    try:
+        _spin_until(executor, lambda: len(heard[BPM]) >= n_bpm
+                    and len(heard[LAYOUT]) >= n_layout_early + n_layout_late,
+                    40, "replayed messages")
+        out = _finish(rep)
+    finally:
+        if rep.poll() is None:
+            _finish(rep, signal.SIGINT)
+        executor.shutdown()
+        listener.destroy_node()
+    assert rep.returncode == 0, out
+    assert f"published {n_bpm + n_layout_early + n_layout_late} messages" in out
+    assert heard[BPM] == recorded[BPM]
+    assert heard[LAYOUT] == recorded[LAYOUT]
+
+
+def test_recorder_sigterm_all_and_truncated_replay(tmp_path, isolated_ros_env, ros_context):
+    """--all recorder stopped by SIGTERM writes a complete file; the same log
+    cut inside its last chunk still replays what is complete."""
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from std_msgs.msg import Float64MultiArray
+
+    log_dir = tmp_path / "logs"
+    executor = SingleThreadedExecutor(context=ros_context)
+    talker = rclpy.create_node("talker", context=ros_context)
+    executor.add_node(talker)
+    pub = talker.create_publisher(Float64MultiArray, BPM, 10)  # reliable
+    rec = _start(["clic_vacc_nodes.recorder", "--all", "--log-dir", str(log_dir),
+                  "--chunk-size", "512", "--exclude", "/rosout", "/parameter_events"],
+                 isolated_ros_env, tmp_path)
+    try:
+        _spin_until(executor, lambda: pub.get_subscription_count() > 0, 30, "recorder")
+        time.sleep(0.3)
+        for i in range(40):
+            pub.publish(_bpm_msg(i))
+            time.sleep(0.002)
+        time.sleep(0.5)
+    finally:
+        out = _finish(rec, signal.SIGTERM)
+        executor.shutdown()
+        talker.destroy_node()
+    assert rec.returncode == 0, out
+    logs = sorted(log_dir.glob("clic_vacc_*.mcap"))
+    assert len(logs) == 1, out
+    s = log_summary(logs[0])
+    assert s.complete and set(s.topics) == {BPM} and s.message_count == 40, out
+    assert s.chunk_count > 2
+
+    # truncate inside the last chunk and replay as fast as possible
+    from mcap.reader import make_reader
+
+    with open(logs[0], "rb") as fh:
+        last = make_reader(fh).get_summary().chunk_indexes[-1]
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(logs[0].read_bytes()[:last.chunk_start_offset + last.chunk_length // 2])
+    expected = [m.data for m in read_log(cut)]
+    assert 0 < len(expected) < 40
+    listener = rclpy.create_node("listener", context=ros_context)
+    heard = []
+    # rate 0 is a burst: deep queues on both sides (--queue-depth for replay)
+    listener.create_subscription(Float64MultiArray, BPM, heard.append, 100, raw=True)
+    executor = SingleThreadedExecutor(context=ros_context)
+    executor.add_node(listener)
+    rep = _start(["clic_vacc_nodes.replay", str(cut), "--rate", "0", "--wait-subscribers", "20",
+                  "--queue-depth", "100"],
+                 isolated_ros_env, tmp_path)
+    try:
+        _spin_until(executor, lambda: len(heard) >= len(expected), 40, "replay of truncated log")
+        out = _finish(rep)
+    finally:
+        if rep.poll() is None:
+            _finish(rep, signal.SIGINT)
+        executor.shutdown()
+        listener.destroy_node()
+    assert rep.returncode == 0, out
+    assert heard == expected
+
+
+def test_default_log_path(tmp_path):
+    import datetime
+
+    from clic_vacc_nodes.recorder import default_log_path
+
+    now = datetime.datetime(2031, 2, 3, 4, 5, 6)
+    first = default_log_path(str(tmp_path), "clic_vacc", now)
+    assert first == str(tmp_path / "clic_vacc_20310203_040506.mcap")
+    open(first, "w").close()
+    assert default_log_path(str(tmp_path), "clic_vacc", now) == \
+        str(tmp_path / "clic_vacc_20310203_040506_1.mcap")
