@@ -71,6 +71,7 @@ class CorrectionSettings:
     planes: str = "xy"
     window_correctors: int = 18  # seed: 18 quadrupoles = 9 cells
     window_bpms: int = 50  # seed: 50 BPMs downstream of the first corrector
+    bpms_cover_window: bool = True  # extend the BPMs at least to the quadrupole after the window
     overlap: int = 9  # correctors shared by successive windows (seed: 9 half-cells)
     weight_abs: float = 1.0
     weight_diff: float = 100.0  # seed: best at about 100 (10-100x the trajectory term)
@@ -203,7 +204,13 @@ def windows_for(layout, settings: CorrectionSettings) -> list[tuple[np.ndarray, 
     while first <= last_allowed:
         corr = np.arange(first, min(first + settings.window_correctors, last_allowed + 1))
         downstream = np.flatnonzero(bs > cs[corr[0]])
-        bpms = downstream[:settings.window_bpms]
+        n_bpm = settings.window_bpms
+        if settings.bpms_cover_window:
+            # at high energy 50 BPMs span fewer cells than 18 quadrupoles: extend the
+            # BPM range to the quadrupole after the window so every corrector is seen
+            end_s = cs[min(corr[-1] + 1, cs.size - 1)] if corr[-1] + 1 < cs.size else np.inf
+            n_bpm = max(n_bpm, int(np.count_nonzero(bs[downstream] <= end_s)))
+        bpms = downstream[:n_bpm]
         if bpms.size == 0:
             break
         # keep only correctors with at least one window BPM downstream

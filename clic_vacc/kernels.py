@@ -75,23 +75,26 @@ def projected_emittance(weight, energy, u, up, sig):
     return math.sqrt(det) if det > 0.0 else 0.0
 
 
-@njit(cache=True)
-def track(etype, elen, eidx,
+@njit(cache=True, fastmath=False)
+def track(atype, apre, aidx, final_drift, struct_length,
           quad_strength, quad_dx, quad_dy, corr_x, corr_y,
-          struct_factor, struct_dx, struct_dy, rf_gain, beam_loss, wake_t, slice_weight0,
+          struct_factor, struct_dx, struct_dy, rf_gain, beam_loss, wake_c,
           bpm_dx, bpm_dy, aperture, mslice, n_slices,
           energy, x, xp, y, yp, sigx, sigy, weight,
           start, track_sigma, want_emittance,
           bpm_x, bpm_y, bpm_trans, bpm_ex, bpm_ey, quad_energy_snap, want_snap):
-    """Track the bunch state in place from element `start` to the end.
+    """Track the bunch state in place from action `start` to the line end.
 
-    quad_strength[q] = k1l * E_design * chain scale [eV/m]; corr_x/y[q] = theta * E_design [eV].
-    rf_gain[i], beam_loss[i]: energy gain [eV] of slice i per structure from RF and
-    loading; a structure k gains struct_factor[k] * rf_gain - beam_loss.
-    wake_t[i, j] = e q_j W_T(z_j - z_i) [V/m^2] (lower triangular);
-    slice_weight0[i] nominal charge fraction of slice i.
-    bpm_* outputs are written only for BPMs at or after `start`.
-    Returns the number of macroparticles lost.
+    The lattice is compiled into thin actions (structure centre, quadrupole,
+    BPM), each preceded by the drift `apre` from the previous action; a
+    structure's own length is split around its centre (struct_length is used
+    for the wake). quad_strength[q] = k1l * E_design * chain scale [eV/m];
+    corr_x/y[q] = theta * E_design [eV]. rf_gain[i], beam_loss[i]: energy
+    gain [eV] of slice i per structure from RF and loading; structure k gains
+    struct_factor[k] * rf_gain - beam_loss. wake_c[i, j] = e q_j W_T(z_j - z_i)
+    / (nominal charge fraction of slice j) [V/m^2], so the kick sums the
+    surviving charge-weighted offsets. bpm_* outputs are written only for BPMs
+    at or after `start`. Returns the number of macroparticles lost.
     """
     n_macro = energy.size
     sy = np.zeros(n_slices)
@@ -99,32 +102,22 @@ def track(etype, elen, eidx,
     ky = np.zeros(n_slices)
     kx = np.zeros(n_slices)
     lost = 0
-    for e in range(start, etype.size):
-        t = etype[e]
-        L = elen[e]
-        if t == DRIFT:
-            if L != 0.0:
-                for m in range(n_macro):
-                    x[m] += L * xp[m]
-                    y[m] += L * yp[m]
-                if track_sigma:
-                    for m in range(n_macro):
-                        _drift_sigma(sigx, m, L)
-                        _drift_sigma(sigy, m, L)
-        elif t == STRUCTURE:
-            k = eidx[e]
-            h = 0.5 * L
+    for e in range(start, atype.size):
+        t = atype[e]
+        L = apre[e]
+        if t == STRUCTURE:
+            k = aidx[e]
             dxs = struct_dx[k]
             dys = struct_dy[k]
             for i in range(n_slices):
                 sx[i] = 0.0
                 sy[i] = 0.0
             for m in range(n_macro):
-                x[m] += h * xp[m]
-                y[m] += h * yp[m]
+                x[m] += L * xp[m]
+                y[m] += L * yp[m]
                 if track_sigma:
-                    _drift_sigma(sigx, m, h)
-                    _drift_sigma(sigy, m, h)
+                    _drift_sigma(sigx, m, L)
+                    _drift_sigma(sigy, m, L)
                 if weight[m] > 0.0:
                     ox = x[m] - dxs
                     oy = y[m] - dys
@@ -135,15 +128,16 @@ def track(etype, elen, eidx,
                         i = mslice[m]
                         sx[i] += weight[m] * ox
                         sy[i] += weight[m] * oy
+            ls = struct_length[k]
             for i in range(n_slices):
                 vx = 0.0
                 vy = 0.0
                 for j in range(i):
-                    c = wake_t[i, j] / slice_weight0[j]
+                    c = wake_c[i, j]
                     vx += c * sx[j]
                     vy += c * sy[j]
-                kx[i] = L * vx
-                ky[i] = L * vy
+                kx[i] = ls * vx
+                ky[i] = ls * vy
             f = struct_factor[k]
             for m in range(n_macro):
                 i = mslice[m]
@@ -154,49 +148,53 @@ def track(etype, elen, eidx,
                         weight[m] = 0.0
                         lost += 1
                     e_new = e_old
-                r = e_old / e_new
+                inv = 1.0 / e_new
+                r = e_old * inv
                 energy[m] = e_new
-                xp[m] = xp[m] * r + kx[i] / e_new
-                yp[m] = yp[m] * r + ky[i] / e_new
-                x[m] += h * xp[m]
-                y[m] += h * yp[m]
+                xp[m] = xp[m] * r + kx[i] * inv
+                yp[m] = yp[m] * r + ky[i] * inv
                 if track_sigma:
                     # dipole kicks leave the beam matrix alone; damping scales the angle terms
                     sigx[m, 1] *= r
                     sigx[m, 2] *= r * r
                     sigy[m, 1] *= r
                     sigy[m, 2] *= r * r
-                    _drift_sigma(sigx, m, h)
-                    _drift_sigma(sigy, m, h)
         elif t == QUADRUPOLE:
-            q = eidx[e]
+            q = aidx[e]
             ks = quad_strength[q]
             dxq = quad_dx[q]
             dyq = quad_dy[q]
             cx = corr_x[q]
             cy = corr_y[q]
-            if want_snap:
-                for m in range(n_macro):
-                    quad_energy_snap[q, m] = energy[m]
             for m in range(n_macro):
+                x[m] += L * xp[m]
+                y[m] += L * yp[m]
                 inv_e = 1.0 / energy[m]
                 kk = ks * inv_e
                 xp[m] += -kk * (x[m] - dxq) + cx * inv_e
                 yp[m] += kk * (y[m] - dyq) + cy * inv_e
-            if track_sigma:
-                for m in range(n_macro):
-                    kk = ks / energy[m]
+                if track_sigma:
+                    _drift_sigma(sigx, m, L)
+                    _drift_sigma(sigy, m, L)
                     # thin lens: x focused by +kk, y by -kk
                     sigx[m, 2] += -2.0 * kk * sigx[m, 1] + kk * kk * sigx[m, 0]
                     sigx[m, 1] += -kk * sigx[m, 0]
                     sigy[m, 2] += 2.0 * kk * sigy[m, 1] + kk * kk * sigy[m, 0]
                     sigy[m, 1] += kk * sigy[m, 0]
+            if want_snap:
+                for m in range(n_macro):
+                    quad_energy_snap[q, m] = energy[m]
         else:  # BPM
-            b = eidx[e]
+            b = aidx[e]
             wsum = 0.0
             mx = 0.0
             my = 0.0
             for m in range(n_macro):
+                x[m] += L * xp[m]
+                y[m] += L * yp[m]
+                if track_sigma:
+                    _drift_sigma(sigx, m, L)
+                    _drift_sigma(sigy, m, L)
                 w = weight[m]
                 wsum += w
                 mx += w * x[m]
@@ -211,12 +209,19 @@ def track(etype, elen, eidx,
             if want_emittance:
                 bpm_ex[b] = projected_emittance(weight, energy, x, xp, sigx)
                 bpm_ey[b] = projected_emittance(weight, energy, y, yp, sigy)
+    if final_drift != 0.0:
+        for m in range(n_macro):
+            x[m] += final_drift * xp[m]
+            y[m] += final_drift * yp[m]
+            if track_sigma:
+                _drift_sigma(sigx, m, final_drift)
+                _drift_sigma(sigy, m, final_drift)
     return lost
 
 
 @njit(cache=True)
-def corrector_responses(etype, elen, eidx, quad_elem, quad_strength, quad_energy_design,
-                        struct_factor, rf_gain, beam_loss, wake_t, slice_weight0,
+def corrector_responses(atype, apre, aidx, final_drift, struct_length, quad_action, quad_strength,
+                        quad_energy_design, struct_factor, rf_gain, beam_loss, wake_c,
                         mslice, macro_weight, n_slices, quad_energy_snap, n_bpms,
                         resp_x, resp_y, final_x, final_y):
     """Exact linear response of BPM centroids and final macroparticle centroids
@@ -224,9 +229,11 @@ def corrector_responses(etype, elen, eidx, quad_elem, quad_strength, quad_energy
 
     Tracks a difference bunch (no misalignments, no initial offset) from each
     corrector to the end, with the macroparticle energies the full bunch had
-    there. resp_x/y[b, q] [m/rad]; final_x/y[q, m, 0:2] (u, u') per rad.
+    there (quad_energy_snap is taken just after the quadrupole, where the
+    energy is the same as at its kick). resp_x/y[b, q] [m/rad];
+    final_x/y[q, m, 0:2] (u, u') per rad.
     """
-    n_quads = quad_elem.size
+    n_quads = quad_action.size
     n_macro = mslice.size
     zq = np.zeros(n_quads)
     zs = np.zeros(struct_factor.size)
@@ -237,6 +244,8 @@ def corrector_responses(etype, elen, eidx, quad_elem, quad_strength, quad_energy
     bt = np.zeros(n_bpms)
     be = np.zeros(n_bpms)
     snap = np.zeros((1, 1))
+    cx = np.zeros(n_quads)
+    cy = np.zeros(n_quads)
     for q in range(n_quads):
         energy = quad_energy_snap[q].copy()
         x = np.zeros(n_macro)
@@ -244,19 +253,19 @@ def corrector_responses(etype, elen, eidx, quad_elem, quad_strength, quad_energy
         y = np.zeros(n_macro)
         yp = np.zeros(n_macro)
         w = macro_weight.copy()
-        cx = np.zeros(n_quads)
-        cy = np.zeros(n_quads)
+        cx[:] = 0.0
+        cy[:] = 0.0
         cx[q] = quad_energy_design[q]
         cy[q] = quad_energy_design[q]
         for b in range(n_bpms):
             bx[b] = 0.0
             by[b] = 0.0
-        # large aperture: the response is the derivative, losses are not linear
-        track(etype, elen, eidx, quad_strength, zq, zq, cx, cy,
-              struct_factor, zs, zs, rf_gain, beam_loss, wake_t, slice_weight0,
+        # no aperture: the response is the derivative; losses are not linear
+        track(atype, apre, aidx, final_drift, struct_length, quad_strength, zq, zq, cx, cy,
+              struct_factor, zs, zs, rf_gain, beam_loss, wake_c,
               zb, zb, 1e300, mslice, n_slices,
               energy, x, xp, y, yp, dummy_sig, dummy_sig, w,
-              quad_elem[q], False, False, bx, by, bt, be, be, snap, False)
+              quad_action[q], False, False, bx, by, bt, be, be, snap, False)
         for b in range(n_bpms):
             resp_x[b, q] = bx[b]
             resp_y[b, q] = by[b]

@@ -71,9 +71,46 @@ class Lattice:
     def n_bpms(self) -> int:
         return len(self.bpm_s)
 
+    def compiled(self) -> "CompiledLattice":
+        """Thin-action form for the kernel (cached): every structure centre,
+        quadrupole and BPM is an action preceded by the drift from the last one."""
+        if getattr(self, "_compiled", None) is None:
+            self._compiled = compile_actions(self)
+        return self._compiled
+
     def cells_before(self, s: float) -> float:
         """Number of FODO cells (two quadrupoles each) with a quadrupole before s."""
         return float(np.count_nonzero(self.quad_s < s)) / 2.0
+
+
+@dataclass
+class CompiledLattice:
+    action_type: np.ndarray  # int8: STRUCTURE, QUADRUPOLE or BPM
+    action_pre: np.ndarray  # drift before the action [m]
+    action_index: np.ndarray  # into the per-type table
+    final_drift: float  # from the last action to the line end [m]
+    quad_action: np.ndarray  # action index of every quadrupole
+
+
+def compile_actions(lat: "Lattice") -> CompiledLattice:
+    types, pre, idx = [], [], []
+    pending = 0.0
+    for t, L, i in zip(lat.element_type, lat.element_length, lat.element_index):
+        if t == DRIFT:
+            pending += L
+        elif t == STRUCTURE:
+            types.append(STRUCTURE)
+            pre.append(pending + 0.5 * L)
+            idx.append(i)
+            pending = 0.5 * L
+        else:
+            types.append(int(t))
+            pre.append(pending + L)
+            idx.append(i)
+            pending = 0.0
+    types = np.array(types, dtype=np.int8)
+    return CompiledLattice(types, np.array(pre), np.array(idx, dtype=np.int64), float(pending),
+                           np.flatnonzero(types == QUADRUPOLE).astype(np.int64))
 
 
 def rf_wavenumber(cfg: MachineConfig) -> float:

@@ -156,7 +156,6 @@ class Machine:
         self._settings = _Settings(np.zeros(lat.n_quads), np.zeros(lat.n_quads), self.cfg.bunch_population)
         self._cache: OrderedDict[Condition, _LinearModel] = OrderedDict()
         self._pulse_id = 0
-        self._quad_elem = np.flatnonzero(lat.element_type == QUADRUPOLE).astype(np.int64)
         self._mslice = self.bunch.macro_slice().astype(np.int64)
         self._mweight = self.bunch.macro_weight()
         self._design: DesignOptics | None = None
@@ -288,8 +287,9 @@ class Machine:
         else:
             factor[lat.struct_s < c.gradient_scaling_end] = 1.0 + c.energy_offset
         if cfg.transverse_wake:
+            # per unit charge fraction, so the kernel can sum weight-scaled offsets
             wake = transverse_wake_matrix(b.z, c.population * b.slice_weight,
-                                          cfg.iris_radius, cfg.cell_gap, cfg.cell_period)
+                                          cfg.iris_radius, cfg.cell_gap, cfg.cell_period) / b.slice_weight[None, :]
         else:
             wake = np.zeros((b.n_slices, b.n_slices))
         chain = np.where(lat.quad_chain == F_CHAIN, c.scale_f, c.scale_d)
@@ -324,9 +324,10 @@ class Machine:
         snap = np.zeros((lat.n_quads, n)) if want_snap else np.zeros((1, 1))
         design_e = lat.quad_energy
         m = misalignment
-        kernels.track(lat.element_type, lat.element_length, lat.element_index,
+        cl = lat.compiled()
+        kernels.track(cl.action_type, cl.action_pre, cl.action_index, cl.final_drift, lat.struct_length,
                       strength, m.quad_dx, m.quad_dy, cx * design_e, cy * design_e,
-                      factor, m.struct_dx, m.struct_dy, rf, loss, wake, self.bunch.slice_weight,
+                      factor, m.struct_dx, m.struct_dy, rf, loss, wake,
                       m.bpm_dx, m.bpm_dy, self.cfg.iris_radius, self._mslice, self.bunch.n_slices,
                       energy, x, xp, y, yp, sigx, sigy, weight,
                       0, True, want_profile,
@@ -345,9 +346,10 @@ class Machine:
         nb, nq, n = lat.n_bpms, lat.n_quads, self._mweight.size
         rx, ry = np.zeros((nb, nq)), np.zeros((nb, nq))
         fx, fy = np.zeros((nq, n, 2)), np.zeros((nq, n, 2))
-        kernels.corrector_responses(lat.element_type, lat.element_length, lat.element_index,
-                                    self._quad_elem, strength, lat.quad_energy, factor, rf, loss,
-                                    wake, self.bunch.slice_weight, self._mslice, self._mweight,
+        cl = lat.compiled()
+        kernels.corrector_responses(cl.action_type, cl.action_pre, cl.action_index, cl.final_drift,
+                                    lat.struct_length, cl.quad_action, strength, lat.quad_energy,
+                                    factor, rf, loss, wake, self._mslice, self._mweight,
                                     self.bunch.n_slices, snap, nb, rx, ry, fx, fy)
         model = _LinearModel(out["bx"], out["by"], rx, ry,
                              np.stack([fin["x"], fin["xp"]], 1), np.stack([fin["y"], fin["yp"]], 1),
@@ -459,6 +461,7 @@ def design_response(lat: Lattice, cfg: MachineConfig, energy_offset=0.0, scale_f
     factor, e0, rf, loss, strength = _design_single_particle(lat, cfg, energy_offset, scale_f, scale_d,
                                                              mode, gradient_end)
     quad_elem = np.flatnonzero(lat.element_type == QUADRUPOLE).astype(np.int64)
+    cl = lat.compiled()
     # energy of the design particle at each quadrupole
     n_struct_before = np.searchsorted(np.flatnonzero(lat.element_type == 1), quad_elem)
     cum = np.concatenate([[0.0], np.cumsum(factor * rf[0])])
@@ -466,10 +469,10 @@ def design_response(lat: Lattice, cfg: MachineConfig, energy_offset=0.0, scale_f
     nb, nq = lat.n_bpms, lat.n_quads
     rx, ry = np.zeros((nb, nq)), np.zeros((nb, nq))
     fx, fy = np.zeros((nq, 1, 2)), np.zeros((nq, 1, 2))
-    kernels.corrector_responses(lat.element_type, lat.element_length, lat.element_index, quad_elem,
-                                strength, lat.quad_energy, factor, rf, loss, np.zeros((1, 1)),
-                                np.ones(1), np.zeros(1, dtype=np.int64), np.ones(1), 1, snap, nb,
-                                rx, ry, fx, fy)
+    kernels.corrector_responses(cl.action_type, cl.action_pre, cl.action_index, cl.final_drift,
+                                lat.struct_length, cl.quad_action, strength, lat.quad_energy, factor,
+                                rf, loss, np.zeros((1, 1)), np.zeros(1, dtype=np.int64), np.ones(1), 1,
+                                snap, nb, rx, ry, fx, fy)
     return rx, ry
 
 
