@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import kernels
-from .beam import ELECTRON_REST_ENERGY, make_bunch
+from .beam import ELECTRON_REST_ENERGY, correlated_energy_spread, make_bunch
 from .config import MachineConfig, load_machine_config
 from .errors import Misalignment
 from .lattice import F_CHAIN, QUADRUPOLE, Lattice, build_lattice, slice_energy_gain
@@ -60,7 +60,7 @@ class Truth:
     emittance_y: float
     profile_x: np.ndarray | None = None  # normalized emittance at each BPM [m rad]
     profile_y: np.ndarray | None = None
-    energy_spread_correlated: float = float("nan")
+    energy_spread_correlated: float = float("nan")  # final rms of slice mean energies [1]
 
 
 @dataclass
@@ -385,7 +385,9 @@ class Machine:
                 ux = lm.final_base_x + np.tensordot(s.corrector_x, lm.final_resp_x, axes=(0, 0))
                 uy = lm.final_base_y + np.tensordot(s.corrector_y, lm.final_resp_y, axes=(0, 0))
                 ex, ey = self._final_emittance(lm.weight, lm.final_energy, ux, uy, lm.final_sigx, lm.final_sigy)
-                truth = Truth(bx + m.bpm_dx, by + m.bpm_dy, np.ones(lat.n_bpms), ex, ey)
+                truth = Truth(bx + m.bpm_dx, by + m.bpm_dy, np.ones(lat.n_bpms), ex, ey,
+                              energy_spread_correlated=correlated_energy_spread(
+                                  lm.final_energy, lm.weight, self.bunch.n_energies))
                 trans = truth.transmission
             else:
                 tracked = True
@@ -396,7 +398,8 @@ class Machine:
             uy = np.stack([fin["y"], fin["yp"]], 1)
             ex, ey = self._final_emittance(fin["weight"], fin["energy"], ux, uy, fin["sigx"], fin["sigy"])
             truth = Truth(bx + m.bpm_dx, by + m.bpm_dy, trans, ex, ey,
-                          out["ex"].copy() if profile else None, out["ey"].copy() if profile else None)
+                          out["ex"].copy() if profile else None, out["ey"].copy() if profile else None,
+                          correlated_energy_spread(fin["energy"], fin["weight"], self.bunch.n_energies))
         valid = trans >= MIN_TRANSMISSION
         noise = self.bpm_resolution
         rx = np.where(valid, bx + self._noise.normal(0.0, noise, lat.n_bpms) if noise > 0 else bx, np.nan)

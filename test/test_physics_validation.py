@@ -1,0 +1,226 @@
+"""Analytic checks of the model (physics.md section 5), each with a stated tolerance.
+
+docs/validation.md lists every check with its formula and the achieved error.
+"""
+import math
+
+import numpy as np
+import pytest
+
+from clic_vacc import kernels
+from clic_vacc.beam import correlated_energy_spread
+from clic_vacc.config import load_machine_config
+from clic_vacc.interface import InProcessMachine
+from clic_vacc.correction import CorrectionSettings, run_correction
+from clic_vacc.lattice import BPM, QUADRUPOLE, STRUCTURE, build_lattice
+from clic_vacc.machine import Machine
+
+
+def single_particle_cfg(name="A", **kw):
+    """One slice, one energy, no wakes, no noise: the design particle."""
+    return load_machine_config(name, n_slices=1, n_energies=1, energy_spread=0.0, transverse_wake=False,
+                               longitudinal_wake=False, bpm_resolution=0.0, **kw)
+
+
+# ----------------------------------------------------------------------------- FODO
+def test_thin_lens_fodo_phase_advance_and_beta_from_tracking():
+    """One cell of the first sector tracked at constant energy: mu = 90 deg,
+    beta_max,min = 2 L (1 +- sin(mu/2)) / sin(mu) (L = half-cell length)."""
+    cfg = load_machine_config("A")
+    lat = build_lattice(cfg)
+    cl = lat.compiled()
+    q0, q2 = cl.quad_action[0], cl.quad_action[2]
+    types = cl.action_type[q0:q2].copy()
+    pre = cl.action_pre[q0:q2].copy()
+    pre[0] = 0.0  # start just before the first kick
+    idx = cl.action_index[q0:q2].copy()
+    final = cl.action_pre[q2]  # end just before the third kick: one period
+    energy0 = 9e9
+    strength = lat.quad_k1l * energy0  # constant energy: normalized strength exactly k1l
+    n = 2
+    e = np.full(n, energy0)
+    x = np.array([1e-6, 0.0]); xp = np.array([0.0, 1e-6])
+    y = x.copy(); yp = xp.copy()
+    sig = np.zeros((n, 3))
+    z2 = np.zeros(lat.n_quads); zs = np.zeros(lat.n_structures); zb = np.zeros(lat.n_bpms)
+    kernels.track(types, pre, idx, final, lat.struct_length, strength, z2, z2, z2, z2,
+                  zs, zs, zs, np.zeros(2), np.zeros(2), np.zeros((2, 2)), zb, zb, 1e300,
+                  np.array([0, 1]), 2, e, x, xp, y, yp, sig, sig.copy(), np.ones(n), 0, False, False,
+                  zb.copy(), zb.copy(), zb.copy(), zb.copy(), zb.copy(), np.zeros((1, 1)), False)
+    L = lat.quad_half_cell[0]
+    mu = math.radians(cfg.phase_advance)
+    for u, up, name, expect in ((x, xp, "x", 1 + math.sin(mu / 2)), (y, yp, "y", 1 - math.sin(mu / 2))):
+        m = np.array([[u[0], u[1]], [up[0], up[1]]]) / 1e-6
+        cos_mu = 0.5 * np.trace(m)
+        assert math.degrees(math.acos(cos_mu)) == pytest.approx(cfg.phase_advance, abs=1e-6), name
+        beta = m[0, 1] / math.sin(math.acos(cos_mu))
+        assert beta == pytest.approx(2 * L * expect / math.sin(mu), rel=1e-9), name
+
+
+def test_beta_grows_like_sqrt_energy_and_transitions_are_matched():
+    m = Machine(load_machine_config("A"), seed=None)
+    d = m.design_optics()
+    lat = m.lattice
+    f = lat.quad_chain == 0
+    slope = np.polyfit(np.log(lat.quad_energy[f]), np.log(d.quad_beta_x[f]), 1)[0]
+    assert slope == pytest.approx(0.5, abs=0.05)
+    # matched: beta at every F quadrupole within 1 % of the thin-lens FODO value of its sector
+    half = lat.quad_half_cell
+    expected = 2 * half * (1 + math.sin(math.pi / 4))
+    steps = np.flatnonzero(np.diff(half)) + 1
+    dist = np.min(np.abs(np.arange(lat.n_quads)[:, None] - steps[None, :]), axis=1)
+    interior = f & (dist > 4)  # skip the quadrupoles inside the 6-quadrupole matching sections
+    assert interior.sum() > 100
+    assert np.max(np.abs(d.quad_beta_x[interior] / expected[interior] - 1)) < 0.01
+
+
+# ------------------------------------------------------------------ adiabatic damping
+def test_adiabatic_damping_amplitude_scales_as_e_to_minus_quarter():
+    m = Machine(single_particle_cfg(), seed=None)
+    m.set_corrector_kicks(y=np.r_[1e-6, np.zeros(m.n_correctors - 1)])
+    p = m.pulse(force_tracking=True)
+    lat = m.lattice
+    beta = m.design_optics().beta_y
+    # one sample per sector of constant half-cell length (>= 10 cells long)
+    sector = np.searchsorted(lat.quad_s, lat.bpm_s) - 1
+    half = lat.quad_half_cell[np.clip(sector, 0, lat.n_quads - 1)]
+    amp, norm, energy = [], [], []
+    for h in np.unique(half)[1:]:  # the first sector contains the kick
+        sel = half == h
+        if sel.sum() < 40:
+            continue
+        amp.append(np.max(np.abs(p.bpm_y[sel])))
+        norm.append(np.max(np.abs(p.bpm_y[sel]) / np.sqrt(beta[sel])))
+        energy.append(np.mean(lat.bpm_energy[sel]))
+    le = np.log(energy)
+    assert np.polyfit(le, np.log(amp), 1)[0] == pytest.approx(-0.25, abs=0.03)
+    # Courant-Snyder amplitude: sqrt(J) ~ E^-1/2
+    assert np.polyfit(le, np.log(norm), 1)[0] == pytest.approx(-0.5, abs=0.03)
+
+
+# ------------------------------------------------------------------ two-particle model
+def test_two_particle_model_matches_closed_form():
+    """Constant energy, smooth focusing k (thin lenses every 0.1 m), head on a
+    betatron oscillation y_h = y0 cos(ks); the tail obeys y'' + k^2 y = kappa y_h:
+    y_t = y0 [cos ks + (kappa s / 2k) sin ks]   (Chao, ch. 3)."""
+    energy = 10e9
+    period = 0.1
+    k = 2 * math.pi / 50.0
+    mu = k * period
+    kq = 2 * (1 - math.cos(mu)) / period  # thin-lens kick giving exactly mu per period
+    s_total = 150.0
+    kappa = 2 * k / s_total  # growth factor kappa s / 2k reaches 1 at the end
+    n_per = int(round(s_total / period))
+    types, pre, idx = [], [], []
+    n_bpm = 0
+    for i in range(n_per):
+        types += [STRUCTURE, QUADRUPOLE]
+        pre += [period / 2, period / 2]
+        idx += [i, 0]
+        if (i + 1) % 10 == 0:
+            types.append(BPM); pre.append(0.0); idx.append(n_bpm); n_bpm += 1
+    types = np.array(types, dtype=np.int8); pre = np.array(pre); idx = np.array(idx, dtype=np.int64)
+    w_head, w_tail = 1e-7, 1.0  # BPMs then read the tail
+    wake_c = np.zeros((2, 2)); wake_c[1, 0] = kappa * energy / w_head
+    y0 = 1e-6
+    e = np.full(2, energy)
+    x = np.zeros(2); xp = np.zeros(2); y = np.full(2, y0); yp = np.zeros(2)
+    sig = np.zeros((2, 3))
+    zs = np.zeros(n_per); zb = np.zeros(n_bpm)
+    by = np.zeros(n_bpm)
+    kernels.track(types, pre, idx, 0.0, np.full(n_per, period), np.array([-kq * energy]), np.zeros(1),
+                  np.zeros(1), np.zeros(1), np.zeros(1), zs, zs, zs, np.zeros(2), np.zeros(2), wake_c,
+                  zb, zb, 1e300, np.array([0, 1]), 2, e, x, xp, y, yp, sig, sig.copy(),
+                  np.array([w_head, w_tail]), 0, False, False, zb.copy(), by, zb.copy(), zb.copy(),
+                  zb.copy(), np.zeros((1, 1)), False)
+    s = period * 10 * np.arange(1, n_bpm + 1)
+    tail = y0 * (np.cos(k * s) + kappa * s / (2 * k) * np.sin(k * s))
+    err = np.max(np.abs(by - tail)) / np.max(np.abs(tail))
+    assert err < 0.01
+    assert np.max(np.abs(tail)) > 1.3 * y0  # the wake really drives growth here
+
+
+# ------------------------------------------------------------------ emittance preservation
+@pytest.mark.parametrize("name", ["A", "C"])
+def test_aligned_machine_keeps_its_emittance(name):
+    m = Machine(name, seed=None)
+    ex0, ey0 = m.initial_emittance()
+    p = m.pulse(profile=True)
+    assert abs(p.truth.emittance_x / ex0 - 1) < 0.01
+    assert abs(p.truth.emittance_y / ey0 - 1) < 0.01
+    assert np.max(p.truth.profile_y) / ey0 - 1 < 0.01
+    assert np.allclose(p.truth.transmission, 1.0, rtol=0, atol=1e-12)
+
+
+# ------------------------------------------------------------------ dispersion
+def _reference_track(m: Machine, delta: float) -> np.ndarray:
+    """Independent single-particle tracker over the element list (not the kernel)."""
+    lat, mis, cfg = m.lattice, m.misalignment, m.cfg
+    energy = cfg.injection_energy * (1 + delta)
+    gain = cfg.gradient * cfg.structure_length * math.cos(math.radians(cfg.rf_phase))
+    y = yp = 0.0
+    kx, ky = m.corrector_kicks()
+    out = []
+    for t, L, i in zip(lat.element_type, lat.element_length, lat.element_index):
+        if t == 0:
+            y += L * yp
+        elif t == STRUCTURE:
+            y += 0.5 * L * yp
+            yp *= energy / (energy + gain)
+            energy += gain
+            y += 0.5 * L * yp
+        elif t == QUADRUPOLE:
+            yp += lat.quad_k1l[i] * lat.quad_energy[i] / energy * (y - mis.quad_dy[i])
+            yp += ky[i] * lat.quad_energy[i] / energy
+        else:
+            out.append(y - mis.bpm_dy[i])
+    return np.array(out)
+
+
+def test_dispersion_equals_finite_difference_of_independent_model():
+    m = Machine(single_particle_cfg(final_energy=30e9), seed=4)
+    m.set_corrector_kicks(y=np.random.default_rng(1).normal(0, 2e-6, m.n_correctors))
+    readings = {}
+    for d in (1e-3, -1e-3, 1e-4, -1e-4):
+        m.set_energy_offset(d)
+        readings[d] = m.pulse(force_tracking=True).bpm_y
+        assert np.allclose(readings[d], _reference_track(m, d), rtol=1e-9, atol=1e-15)
+    disp = (readings[1e-3] - readings[-1e-3]) / 2e-3
+    disp_fine = (readings[1e-4] - readings[-1e-4]) / 2e-4
+    ref = (_reference_track(m, 1e-3) - _reference_track(m, -1e-3)) / 2e-3
+    assert np.max(np.abs(disp)) > 1e-5  # a real dispersion signal (m per unit delta)
+    assert np.allclose(disp, ref, rtol=1e-6, atol=1e-12)
+    # linear regime: the central difference does not depend on the step
+    assert np.max(np.abs(disp - disp_fine)) < 1e-3 * np.max(np.abs(disp))
+
+
+# ------------------------------------------------------------------ convergence
+def test_final_emittance_converges_when_slices_and_energies_doubled():
+    cfg = load_machine_config("A", final_energy=60e9)
+    m = Machine(cfg, seed=3)
+    run_correction(InProcessMachine(m), CorrectionSettings(method="one-to-one"))
+    kx, ky = m.corrector_kicks()
+    e1 = m.pulse(force_tracking=True).truth.emittance_y
+    fine = Machine(cfg.replace(n_slices=2 * cfg.n_slices - 1, n_energies=2 * cfg.n_energies), seed=3)
+    fine.set_corrector_kicks(x=kx, y=ky)
+    e2 = fine.pulse(force_tracking=True).truth.emittance_y
+    e0 = m.initial_emittance()[1]
+    assert e1 > 2 * e0  # a machine with real growth, not a trivial one
+    assert abs(e2 / e1 - 1) < 0.05
+
+
+# ------------------------------------------------------------------ RF phase sign
+def _final_spread(name, flip=False):
+    cfg = load_machine_config(name)
+    if flip:
+        cfg = cfg.replace(rf_phase=-cfg.rf_phase)
+    _, fin = Machine(cfg, seed=None).track_truth()
+    return correlated_energy_spread(fin["energy"], fin["weight"], cfg.n_energies)
+
+
+def test_rf_phase_sign_reduces_machine_c_energy_spread():
+    a, c = _final_spread("A"), _final_spread("C")
+    # seed: C's correlated spread is reduced (by about 2); we find 3.8x (docs/validation.md)
+    assert c < a / 2
+    # the wrong sign makes C's spread larger than A's instead
+    assert _final_spread("C", flip=True) > _final_spread("A", flip=True)
