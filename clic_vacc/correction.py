@@ -12,6 +12,7 @@ u_t, R_t those of each test condition t of the method:
     DFS         (N, p0 + delta)                  [dispersion-free]
     DFS-quad    (N, both chains x (1 + delta))
     WFS         (N, F x (1 + delta), D x (1 - delta))
+    DF+WF       DFS with w_disp and WFS with w_wake: the older dispersion-/wake-free baseline
     MW          (N * charge_ratio, p0)           [measured wakefield]
     MW+DF       (N * charge_ratio, p0) with w_wake and (N, p0 + delta) with w_disp
     DW          (N * charge_ratio, p0 + delta) and (N * charge_ratio, p0 - delta)
@@ -33,7 +34,7 @@ import numpy as np
 
 from .interface import Acquisition, MachineInterface
 
-METHODS = ("one-to-one", "DFS", "DFS-quad", "WFS", "MW", "MW+DF", "DW")
+METHODS = ("one-to-one", "DFS", "DFS-quad", "WFS", "DF+WF", "MW", "MW+DF", "DW")
 RESPONSES = ("measured", "model")
 
 
@@ -75,8 +76,8 @@ class CorrectionSettings:
     overlap: int = 9  # correctors shared by successive windows (seed: 9 half-cells)
     weight_abs: float = 1.0
     weight_diff: float = 100.0  # seed: best at about 100 (10-100x the trajectory term)
-    weight_wake: float = 100.0  # MW+DF only
-    weight_disp: float = 100.0  # MW+DF only
+    weight_wake: float = 100.0  # MW+DF (charge term) and DF+WF (detuning term)
+    weight_disp: float = 100.0  # MW+DF and DF+WF (energy term)
     delta: float = 0.01  # test-beam energy offset / chain detuning
     charge_ratio: float = 0.1  # test-beam charge N/10
     dtheta: float = 5e-6  # response-measurement kick [rad]
@@ -156,6 +157,9 @@ class CorrectionSettings:
             return [(TestCondition(scale_f=1 + d, scale_d=1 - d), self.weight_diff)]
         if m == "MW":
             return [(TestCondition(charge_ratio=q), self.weight_diff)]
+        if m == "DF+WF":
+            return [(TestCondition(energy_offset=d), self.weight_disp),
+                    (TestCondition(scale_f=1 + d, scale_d=1 - d), self.weight_wake)]
         if m == "MW+DF":
             return [(TestCondition(charge_ratio=q), self.weight_wake),
                     (TestCondition(energy_offset=d), self.weight_disp)]
@@ -259,14 +263,16 @@ def solve_window(blocks: list[tuple[np.ndarray, np.ndarray, float]], svd_cut: fl
 class _Measurement:
     """Readings and measured responses per condition, with reuse across windows.
 
-    Responses are linear in the kicks, so a corrector's column (over all
-    BPMs) measured once per condition serves every window that contains it.
+    Responses are linear in the kicks, so a corrector's column measured once
+    per condition serves every later window that contains it, as far
+    downstream as BPMs were read when it was measured.
     """
 
     def __init__(self, iface: MachineInterface, settings: CorrectionSettings):
         self.iface = iface
         self.s = settings
-        self.columns: dict[TestCondition, dict[int, tuple[np.ndarray, np.ndarray]]] = {}
+        # condition -> corrector -> (column x, column y, last BPM read)
+        self.columns: dict[TestCondition, dict[int, tuple[np.ndarray, np.ndarray, int]]] = {}
         self.current: TestCondition | None = None
 
     def set_condition(self, c: TestCondition):
@@ -277,14 +283,16 @@ class _Measurement:
                                  energy_offset=c.energy_offset, quad_scaling=(c.scale_f, c.scale_d))
         self.current = c
 
-    def read(self, c: TestCondition) -> Acquisition:
+    def read(self, c: TestCondition, upto_bpm: int) -> Acquisition:
         self.set_condition(c)
-        return self.iface.acquire(self.s.pulses)
+        return self.iface.acquire(self.s.pulses, upto_bpm=upto_bpm)
 
-    def measured_columns(self, c: TestCondition, correctors: np.ndarray, kicks_x, kicks_y):
-        """Response columns (x, y) [m/rad] of `correctors` under condition c."""
+    def measured_columns(self, c: TestCondition, correctors: np.ndarray, kicks_x, kicks_y, need_upto: int,
+                         upto_bpm: int):
+        """Response columns (x, y) [m/rad] of `correctors` under condition c,
+        valid at least to BPM `need_upto`; new measurements read to `upto_bpm`."""
         have = self.columns.setdefault(c, {})
-        todo = [j for j in correctors if j not in have]
+        todo = [j for j in correctors if j not in have or have[j][2] < need_upto]
         if todo:
             self.set_condition(c)
             limit = self.iface.layout.corrector_limit
@@ -295,9 +303,9 @@ class _Measurement:
                     kx[j] = np.clip(kx[j] + sign * self.s.dtheta, -limit, limit)
                     ky[j] = np.clip(ky[j] + sign * self.s.dtheta, -limit, limit)
                     self.iface.set_correctors(x=kx, y=ky)
-                    reads.append((self.iface.acquire(self.s.pulses), kx[j], ky[j]))
+                    reads.append((self.iface.acquire(self.s.pulses, upto_bpm=upto_bpm), kx[j], ky[j]))
                 (ap, xp_, yp_), (am, xm_, ym_) = reads
-                have[j] = ((ap.x - am.x) / (xp_ - xm_), (ap.y - am.y) / (yp_ - ym_))
+                have[j] = ((ap.x - am.x) / (xp_ - xm_), (ap.y - am.y) / (yp_ - ym_), upto_bpm)
             self.iface.set_correctors(x=kicks_x, y=kicks_y)
         rx = np.stack([have[j][0] for j in correctors], axis=1)
         ry = np.stack([have[j][1] for j in correctors], axis=1)
@@ -325,6 +333,9 @@ def run_correction(iface: MachineInterface, settings: CorrectionSettings,
     planes = settings.planes
     for pass_index in range(settings.passes):
         for w, (corr, bpms) in enumerate(wins):
+            # measure response columns as far as the next window reads, so an
+            # overlapping corrector is measured once per condition, not twice
+            measure_upto = int(wins[w + 1][1][-1]) if w + 1 < len(wins) else int(bpms[-1])
             local = settings.at(float(lay.corrector_s[corr[0]]))
             terms = local.terms()
             for it in range(local.iterations):
@@ -332,14 +343,15 @@ def run_correction(iface: MachineInterface, settings: CorrectionSettings,
                     result.stopped = True
                     _finish(result, kx, ky, iface)
                     return result
-                u0 = meas.read(NOMINAL)
-                reads = [(c, w_t, meas.read(c)) for c, w_t in terms]
+                last = int(bpms[-1])
+                u0 = meas.read(NOMINAL, last)
+                reads = [(c, w_t, meas.read(c, last)) for c, w_t in terms]
                 blocks_x, blocks_y = [], []
                 conds = [NOMINAL] + [c for c, _, _ in reads]
                 resp = {}
                 for c in conds:
                     if settings.response == "measured":
-                        resp[c] = meas.measured_columns(c, corr, kx, ky)
+                        resp[c] = meas.measured_columns(c, corr, kx, ky, last, max(last, measure_upto))
                     else:
                         resp[c] = meas.model_columns(c, corr)
                 r0x, r0y = resp[NOMINAL]
@@ -361,7 +373,7 @@ def run_correction(iface: MachineInterface, settings: CorrectionSettings,
                     k[corr] = np.clip(k[corr] + local.gain * dk, -limit, limit)
                 meas.set_condition(NOMINAL)
                 iface.set_correctors(x=kx, y=ky)
-                after = iface.acquire(settings.pulses)
+                after = iface.acquire(settings.pulses, upto_bpm=last)
                 before_rms = _rms(u0.y[bpms] if "y" in planes else u0.x[bpms])
                 after_rms = _rms(after.y[bpms] if "y" in planes else after.x[bpms])
                 entry = dict(window=w, iteration=it, pass_index=pass_index, method=local.method,

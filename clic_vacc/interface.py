@@ -108,8 +108,12 @@ class MachineInterface(abc.ABC):
         """Set the beam/optics condition; returns once applied."""
 
     @abc.abstractmethod
-    def acquire(self, n_pulses: int) -> Acquisition:
-        """Average n_pulses readings taken under the current (applied) state."""
+    def acquire(self, n_pulses: int, upto_bpm: int | None = None) -> Acquisition:
+        """Average n_pulses readings taken under the current (applied) state.
+
+        upto_bpm: the program needs only BPMs 0..upto_bpm (others may read
+        NaN); a machine may ignore it and read all.
+        """
 
     def pulses_used(self) -> int:
         """Pulses consumed so far (including settling); for accounting."""
@@ -162,13 +166,13 @@ class InProcessMachine(MachineInterface):
         c = self.machine.condition
         return MachineState(c.population, c.energy_offset, c.scale_f, c.scale_d, self.machine.settings_revision)
 
-    def acquire(self, n_pulses: int) -> Acquisition:
+    def acquire(self, n_pulses: int, upto_bpm: int | None = None) -> Acquisition:
         if n_pulses < 1:
             raise ValueError("n_pulses must be >= 1")
         xs, ys, ids = [], [], []
         valid = np.ones(self.layout.n_bpms, dtype=bool)
         for _ in range(n_pulses):
-            p = self.machine.pulse()
+            p = self.machine.pulse(upto_bpm=upto_bpm)
             xs.append(p.bpm_x)
             ys.append(p.bpm_y)
             ids.append(p.pulse_id)

@@ -90,6 +90,7 @@ class CompiledLattice:
     action_index: np.ndarray  # into the per-type table
     final_drift: float  # from the last action to the line end [m]
     quad_action: np.ndarray  # action index of every quadrupole
+    bpm_action: np.ndarray  # action index of every BPM
 
 
 def compile_actions(lat: "Lattice") -> CompiledLattice:
@@ -110,7 +111,8 @@ def compile_actions(lat: "Lattice") -> CompiledLattice:
             pending = 0.0
     types = np.array(types, dtype=np.int8)
     return CompiledLattice(types, np.array(pre), np.array(idx, dtype=np.int64), float(pending),
-                           np.flatnonzero(types == QUADRUPOLE).astype(np.int64))
+                           np.flatnonzero(types == QUADRUPOLE).astype(np.int64),
+                           np.flatnonzero(types == BPM).astype(np.int64))
 
 
 def rf_wavenumber(cfg: MachineConfig) -> float:

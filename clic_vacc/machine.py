@@ -311,7 +311,7 @@ class Machine:
         return sig[0], sig[1]
 
     def _track(self, c: Condition, cx, cy, misalignment: Misalignment, want_profile=False,
-               want_snap=False):
+               want_snap=False, upto_bpm: int | None = None):
         lat = self.lattice
         rf, loss, factor, e0, wake, strength = self._longitudinal(c)
         n = e0.size
@@ -325,7 +325,11 @@ class Machine:
         design_e = lat.quad_energy
         m = misalignment
         cl = lat.compiled()
-        kernels.track(cl.action_type, cl.action_pre, cl.action_index, cl.final_drift, lat.struct_length,
+        # a partial pulse stops at the last BPM read (views, no copies)
+        stop = cl.action_type.size if upto_bpm is None else int(cl.bpm_action[upto_bpm]) + 1
+        final_drift = cl.final_drift if upto_bpm is None else 0.0
+        kernels.track(cl.action_type[:stop], cl.action_pre[:stop], cl.action_index[:stop], final_drift,
+                      lat.struct_length,
                       strength, m.quad_dx, m.quad_dy, cx * design_e, cy * design_e,
                       factor, m.struct_dx, m.struct_dy, rf, loss, wake,
                       m.bpm_dx, m.bpm_dy, self.cfg.iris_radius, self._mslice, self.bunch.n_slices,
@@ -365,47 +369,76 @@ class Machine:
         return ex, ey
 
     # ------------------------------------------------------------------- pulse
-    def pulse(self, profile: bool = False, force_tracking: bool = False) -> Pulse:
+    def pulse(self, profile: bool = False, force_tracking: bool = False,
+              upto_bpm: int | None = None) -> Pulse:
         """One machine pulse: noisy BPM readings + simulation truth.
 
         profile=True also returns the emittance at every BPM (full tracking).
+        upto_bpm: read only BPMs 0..upto_bpm (a control system reading a BPM
+        subset); the others read NaN and the final-emittance truth is NaN.
         """
         c = self.condition
         s = self._settings
         lat, m = self.lattice, self.misalignment
+        nb = lat.n_bpms
+        if upto_bpm is not None:
+            upto_bpm = int(upto_bpm)
+            if not 0 <= upto_bpm < nb:
+                raise SettingError(f"upto_bpm must be in 0..{nb - 1}")
+            if upto_bpm == nb - 1:
+                upto_bpm = None
+        n_read = nb if upto_bpm is None else upto_bpm + 1
         tracked = profile or force_tracking or not self.cfg.linear_cache
         truth = None
         if not tracked:
             lm = self._linear_model(c)
-            bx = lm.base_x + lm.resp_x @ s.corrector_x
-            by = lm.base_y + lm.resp_y @ s.corrector_y
-            if np.all(np.isfinite(bx)) and np.all(np.isfinite(by)) and \
-                    max(np.max(np.abs(bx + m.bpm_dx)), np.max(np.abs(by + m.bpm_dy))) < self.cfg.linear_guard \
-                    and np.all(lm.weight == self._mweight):
-                ux = lm.final_base_x + np.tensordot(s.corrector_x, lm.final_resp_x, axes=(0, 0))
-                uy = lm.final_base_y + np.tensordot(s.corrector_y, lm.final_resp_y, axes=(0, 0))
-                ex, ey = self._final_emittance(lm.weight, lm.final_energy, ux, uy, lm.final_sigx, lm.final_sigy)
-                truth = Truth(bx + m.bpm_dx, by + m.bpm_dy, np.ones(lat.n_bpms), ex, ey,
+            bx = lm.base_x[:n_read] + lm.resp_x[:n_read] @ s.corrector_x
+            by = lm.base_y[:n_read] + lm.resp_y[:n_read] @ s.corrector_y
+            # the linear model is exact while nothing is lost; large centroids hint at
+            # losses (not linear), so such pulses are tracked instead
+            if np.all(np.isfinite(bx)) and np.all(np.isfinite(by)) and np.all(lm.weight == self._mweight) and \
+                    max(np.max(np.abs(bx + m.bpm_dx[:n_read])), np.max(np.abs(by + m.bpm_dy[:n_read]))) \
+                    < self.cfg.linear_guard:
+                if upto_bpm is None:
+                    ux = lm.final_base_x + np.tensordot(s.corrector_x, lm.final_resp_x, axes=(0, 0))
+                    uy = lm.final_base_y + np.tensordot(s.corrector_y, lm.final_resp_y, axes=(0, 0))
+                    ex, ey = self._final_emittance(lm.weight, lm.final_energy, ux, uy,
+                                                   lm.final_sigx, lm.final_sigy)
+                else:
+                    ex = ey = float("nan")
+                trans = np.ones(n_read)
+                truth = Truth(bx + m.bpm_dx[:n_read], by + m.bpm_dy[:n_read], trans, ex, ey,
                               energy_spread_correlated=correlated_energy_spread(
                                   lm.final_energy, lm.weight, self.bunch.n_energies))
-                trans = truth.transmission
             else:
                 tracked = True
         if tracked:
-            out, fin, _ = self._track(c, s.corrector_x, s.corrector_y, m, want_profile=profile)
-            bx, by, trans = out["bx"], out["by"], out["bt"]
-            ux = np.stack([fin["x"], fin["xp"]], 1)
-            uy = np.stack([fin["y"], fin["yp"]], 1)
-            ex, ey = self._final_emittance(fin["weight"], fin["energy"], ux, uy, fin["sigx"], fin["sigy"])
-            truth = Truth(bx + m.bpm_dx, by + m.bpm_dy, trans, ex, ey,
-                          out["ex"].copy() if profile else None, out["ey"].copy() if profile else None,
-                          correlated_energy_spread(fin["energy"], fin["weight"], self.bunch.n_energies))
+            out, fin, _ = self._track(c, s.corrector_x, s.corrector_y, m, want_profile=profile,
+                                      upto_bpm=upto_bpm)
+            bx, by, trans = out["bx"][:n_read], out["by"][:n_read], out["bt"][:n_read]
+            if upto_bpm is None:
+                ux = np.stack([fin["x"], fin["xp"]], 1)
+                uy = np.stack([fin["y"], fin["yp"]], 1)
+                ex, ey = self._final_emittance(fin["weight"], fin["energy"], ux, uy, fin["sigx"], fin["sigy"])
+                spread = correlated_energy_spread(fin["energy"], fin["weight"], self.bunch.n_energies)
+            else:
+                ex = ey = spread = float("nan")
+            truth = Truth(bx + m.bpm_dx[:n_read], by + m.bpm_dy[:n_read], trans, ex, ey,
+                          out["ex"][:n_read].copy() if profile else None,
+                          out["ey"][:n_read].copy() if profile else None, spread)
         valid = trans >= MIN_TRANSMISSION
+        rx = np.full(nb, np.nan)
+        ry = np.full(nb, np.nan)
         noise = self.bpm_resolution
-        rx = np.where(valid, bx + self._noise.normal(0.0, noise, lat.n_bpms) if noise > 0 else bx, np.nan)
-        ry = np.where(valid, by + self._noise.normal(0.0, noise, lat.n_bpms) if noise > 0 else by, np.nan)
+        if noise > 0:
+            bx = bx + self._noise.normal(0.0, noise, n_read)
+            by = by + self._noise.normal(0.0, noise, n_read)
+        rx[:n_read] = np.where(valid, bx, np.nan)
+        ry[:n_read] = np.where(valid, by, np.nan)
+        valid_all = np.zeros(nb, dtype=bool)
+        valid_all[:n_read] = valid
         self._pulse_id += 1
-        return Pulse(self._pulse_id, rx, ry, valid, c, truth, tracked)
+        return Pulse(self._pulse_id, rx, ry, valid_all, c, truth, tracked)
 
     def track_truth(self) -> tuple[dict, dict]:
         """Full tracking with the applied settings (truth only, no noise): (bpm, final) dicts."""

@@ -38,4 +38,4 @@ parameters:
   transverse_wake: {value: true, unit: "1", status: chosen, why: "Bane's fit (physics.md section 3)"}
   longitudinal_wake: {value: true, unit: "1", status: chosen, why: "Bane's fit (physics.md section 3)"}
   linear_cache: {value: true, unit: "1", status: chosen, why: "pulses reuse exact linear responses for a fixed longitudinal condition"}
-  linear_guard: {value: 0.5e-3, unit: m, status: chosen, why: "above this BPM centroid the machine tracks fully so beam loss is seen"}
+  linear_guard: {value: 0.1e-3, unit: m, status: chosen, why: "pulses whose BPM centroids exceed this are tracked, not taken from the linear model; uncorrected machines start losing tail charge at 0.35-0.45 mm centroid, so 0.1 mm keeps a margin of about 4"}

@@ -1,0 +1,219 @@
+"""Command line: `python -m clic_vacc <command>` (also installed as lib/clic_vacc/clic_vacc).
+
+Commands:
+  track   build a machine, apply its seeded misalignments, track one pulse,
+          print the emittance along the linac and plot emittance and trajectory
+  correct run one correction in-process and report before/after
+  study   methods x machines x seeds x BPM resolutions, parallel (Dask), resumable
+  summary re-make the summary and plots of a study directory
+  export  write a built machine as JSON or CSV tables
+  report  plots from an MCAP log of a ROS run
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+
+import numpy as np
+
+
+def _machine(args):
+    from .config import load_machine_config
+    from .machine import Machine
+
+    over = json.loads(args.set) if getattr(args, "set", None) else {}
+    cfg = load_machine_config(args.machine, **over)
+    return Machine(cfg, seed=None if args.seed < 0 else args.seed,
+                   misalignment=getattr(args, "misalignment", None) or None)
+
+
+def cmd_track(args) -> int:
+    t0 = time.perf_counter()
+    m = _machine(args)
+    p = m.pulse(profile=True)
+    ex0, ey0 = m.initial_emittance()
+    print(f"machine {m.cfg.name}, seed {m.seed}: {m.lattice.length:.1f} m, {m.n_correctors} quadrupoles, "
+          f"{m.n_bpms} BPMs, {m.lattice.n_structures} structures")
+    print(f"initial gamma*eps: x {ex0:.4e}  y {ey0:.4e} m rad")
+    print(f"{'s [m]':>8} {'E [GeV]':>8} {'eps_x [m rad]':>14} {'eps_y [m rad]':>14} {'y rms [um]':>11} {'transm.':>8}")
+    lat = m.lattice
+    for s_mark in np.arange(0.0, lat.length + 1.0, args.every):
+        i = min(int(np.searchsorted(lat.bpm_s, s_mark)), m.n_bpms - 1)
+        lo = max(0, i - 10)
+        yrms = np.sqrt(np.nanmean(p.truth.centroid_y[lo:i + 1] ** 2)) * 1e6
+        print(f"{lat.bpm_s[i]:8.1f} {lat.bpm_energy[i] / 1e9:8.2f} {p.truth.profile_x[i]:14.4e} "
+              f"{p.truth.profile_y[i]:14.4e} {yrms:11.2f} {p.truth.transmission[i]:8.3f}")
+    print(f"final gamma*eps: x {p.truth.emittance_x:.4e}  y {p.truth.emittance_y:.4e} m rad "
+          f"(growth y {p.truth.emittance_y / ey0 - 1:+.3g}); correlated energy spread "
+          f"{p.truth.energy_spread_correlated * 100:.3f} %")
+    if args.out:
+        os.makedirs(args.out, exist_ok=True)
+        path = os.path.join(args.out, f"track_{m.cfg.name}_seed{m.seed}.png")
+        _plot_track(m, p, path)
+        print(f"plot: {path}")
+    print(f"wall time {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
+def _plot_track(m, p, path):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    s = m.lattice.bpm_s
+    fig, (a1, a2) = plt.subplots(2, 1, figsize=(9, 7), sharex=True)
+    a1.semilogy(s, p.truth.profile_y, label=r"$\gamma\epsilon_y$")
+    a1.semilogy(s, p.truth.profile_x, label=r"$\gamma\epsilon_x$")
+    a1.set_ylabel("normalized emittance [m rad]")
+    a1.legend()
+    a1.set_title(f"machine {m.cfg.name}, seed {m.seed}: one pulse")
+    a2.plot(s, p.bpm_y * 1e6, ".", ms=2, label="BPM reading y")
+    a2.plot(s, p.truth.centroid_y * 1e6, lw=0.8, label="true centroid y")
+    a2.set_ylabel("[um]")
+    a2.set_xlabel("s [m]")
+    a2.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def cmd_correct(args) -> int:
+    from .correction import CorrectionSettings, run_correction
+    from .interface import InProcessMachine
+
+    m = _machine(args)
+    if args.bpm_resolution is not None:
+        m.bpm_resolution = args.bpm_resolution
+    settings = CorrectionSettings.from_dict(dict(json.loads(args.settings or "{}"), method=args.method,
+                                                 response=args.response))
+    before = m.pulse(force_tracking=True).truth
+    t0 = time.perf_counter()
+
+    def progress(ev):
+        if not args.quiet:
+            print(f"window {ev.window + 1:3d}/{ev.n_windows} [{ev.method}] correctors {ev.first_corrector}-"
+                  f"{ev.last_corrector}: rms {ev.residual_before * 1e6:8.2f} -> {ev.residual_after * 1e6:8.2f} um, "
+                  f"pulses {ev.pulses_used}", flush=True)
+
+    res = run_correction(InProcessMachine(m), settings, progress=progress)
+    after = m.pulse(force_tracking=True).truth
+    print(f"{settings.method} ({settings.response} responses): final gamma*eps_y {before.emittance_y:.4e} -> "
+          f"{after.emittance_y:.4e} m rad, x {before.emittance_x:.4e} -> {after.emittance_x:.4e}; "
+          f"{res.pulses_used} pulses, {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
+def cmd_study(args) -> int:
+    from .study import make_tasks, plot_study, run_study, write_summary
+
+    seeds = range(args.first_seed, args.first_seed + args.seeds)
+    tasks = make_tasks(args.machines.split(","), args.methods.split(","), seeds,
+                       [float(v) for v in args.resolutions.split(",")],
+                       overrides=json.loads(args.settings or "{}"),
+                       machine_overrides=json.loads(args.set or "{}"))
+    print(f"study: {len(tasks)} tasks -> {args.out}", flush=True)
+    t0 = time.perf_counter()
+    results = run_study(tasks, args.out, workers=args.workers, scheduler=args.scheduler,
+                        progress_bar=not args.quiet)
+    files = write_summary(results, args.out) + plot_study(results, args.out)
+    print(open(files[2], encoding="utf-8").read())
+    print(f"{len(results)} results, wall time {time.perf_counter() - t0:.1f} s; files: " + ", ".join(files))
+    return 0
+
+
+def cmd_summary(args) -> int:
+    from .study import load_results, plot_study, write_summary
+
+    results = load_results(os.path.join(args.out, "results.jsonl"))
+    files = write_summary(results, args.out) + plot_study(results, args.out)
+    print(open(files[2], encoding="utf-8").read())
+    return 0
+
+
+def cmd_export(args) -> int:
+    from .export import export_machine
+
+    for f in export_machine(_machine(args), args.path):
+        print(f)
+    return 0
+
+
+def cmd_report(args) -> int:
+    from .report import make_report
+
+    for f in make_report(args.log, args.out):
+        print(f)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="clic_vacc", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = p.add_subparsers(dest="command", required=True)
+
+    def machine_args(sp):
+        sp.add_argument("--machine", default="A", help="A, B, C or a machine YAML path (default A)")
+        sp.add_argument("--seed", type=int, default=1, help="misalignment seed; -1 = perfectly aligned")
+        sp.add_argument("--misalignment", help="misalignment file (.npz/.json) instead of a seed")
+        sp.add_argument("--set", help='JSON of machine parameter overrides, e.g. \'{"final_energy": 30e9}\'')
+
+    sp = sub.add_parser("track", help="track one pulse and print/plot the emittance along the linac")
+    machine_args(sp)
+    sp.add_argument("--every", type=float, default=200.0, help="print spacing [m]")
+    sp.add_argument("--out", default="out", help="plot directory ('' = no plot)")
+    sp.set_defaults(fn=cmd_track)
+
+    sp = sub.add_parser("correct", help="run one correction in-process")
+    machine_args(sp)
+    sp.add_argument("--method", default="DW")
+    sp.add_argument("--response", default="measured", choices=["measured", "model"])
+    sp.add_argument("--bpm-resolution", type=float)
+    sp.add_argument("--settings", help="JSON of CorrectionSettings overrides")
+    sp.add_argument("--quiet", action="store_true")
+    sp.set_defaults(fn=cmd_correct)
+
+    sp = sub.add_parser("study", help="many machines x methods, parallel and resumable")
+    sp.add_argument("--machines", default="A")
+    sp.add_argument("--methods", default="pre-aligned,one-to-one,DF+WF,MW,MW+DF,DW,DW-schedule")
+    sp.add_argument("--seeds", type=int, default=20, help="number of random machines")
+    sp.add_argument("--first-seed", type=int, default=1)
+    sp.add_argument("--resolutions", default="1e-7", help="comma list of BPM resolutions [m]")
+    sp.add_argument("--settings", help="JSON of CorrectionSettings overrides for every task")
+    sp.add_argument("--set", help="JSON of machine parameter overrides for every task")
+    sp.add_argument("--workers", type=int, help="local worker processes (default: all cores)")
+    sp.add_argument("--scheduler", help="address of an existing Dask scheduler (tcp://host:8786)")
+    sp.add_argument("--out", default="out/study")
+    sp.add_argument("--quiet", action="store_true")
+    sp.set_defaults(fn=cmd_study)
+
+    sp = sub.add_parser("summary", help="re-make the summary and plots of a study directory")
+    sp.add_argument("--out", default="out/study")
+    sp.set_defaults(fn=cmd_summary)
+
+    sp = sub.add_parser("export", help="export the built machine (elements, offsets, beam) as JSON or CSV")
+    machine_args(sp)
+    sp.add_argument("path", help="output .json or .csv")
+    sp.set_defaults(fn=cmd_export)
+
+    sp = sub.add_parser("report", help="plots from an MCAP log of a ROS run")
+    sp.add_argument("log", help="the .mcap file")
+    sp.add_argument("--out", default="out/report")
+    sp.set_defaults(fn=cmd_report)
+    return p
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.fn(args) or 0)
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,286 @@
+"""Offline studies: methods x machines x seeds x BPM resolutions.
+
+Each task builds one random machine, runs one correction recipe through the
+same `MachineInterface` the ROS corrector uses, and records the truth
+(final emittance, emittance along s, emittance after every window). Tasks
+run on all local cores through a Dask distributed LocalCluster, or on an
+existing cluster given its scheduler address. Results append to
+`results.jsonl` as they finish, so an interrupted study resumes where it
+stopped; the summary (CSV + JSON + Markdown) and plots are made from that file.
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import os
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .config import load_machine_config
+from .correction import CorrectionSettings, run_correction
+from .interface import InProcessMachine
+from .machine import Machine
+
+# Machine B is machine A with other random misalignments: its seeds are offset.
+SEED_OFFSET = {"A": 0, "B": 100_000, "C": 200_000}
+
+# Named correction recipes. Values not given use CorrectionSettings defaults.
+RECIPES: dict[str, dict | None] = {
+    "pre-aligned": None,  # no beam-based correction: the survey-aligned machine
+    "one-to-one": dict(method="one-to-one"),
+    "DF+WF": dict(method="DF+WF"),
+    "DFS": dict(method="DFS"),
+    "WFS": dict(method="WFS"),
+    "MW": dict(method="MW"),
+    "MW+DF": dict(method="MW+DF"),
+    "DW": dict(method="DW"),
+    # seed, machines B and C: DW in the first half, MW from about 1500 m,
+    # trajectory term stressed near the end (chosen: x10 beyond 2800 m)
+    "DW-schedule": dict(method="DW", schedule=[dict(until_s=1500.0, method="DW"),
+                                               dict(until_s=2800.0, method="MW"),
+                                               dict(until_s=math.inf, method="MW", weight_abs=10.0)]),
+}
+
+
+@dataclass
+class Task:
+    machine: str
+    recipe: str
+    seed: int
+    bpm_resolution: float
+    overrides: dict = field(default_factory=dict)  # CorrectionSettings overrides
+    machine_overrides: dict = field(default_factory=dict)  # MachineConfig overrides
+
+    @property
+    def key(self) -> str:
+        blob = json.dumps(dataclasses.asdict(self), sort_keys=True, default=str)
+        return hashlib.sha1(blob.encode()).hexdigest()[:16]
+
+
+def settings_for(task: Task) -> CorrectionSettings | None:
+    recipe = RECIPES[task.recipe]
+    if recipe is None:
+        return None
+    d = dict(recipe)
+    d.update(task.overrides)
+    return CorrectionSettings.from_dict(d)
+
+
+def run_task(task: Task | dict) -> dict:
+    """Run one task; returns a JSON-serialisable result (never raises for physics failures)."""
+    if isinstance(task, dict):
+        task = Task(**task)
+    t0 = time.perf_counter()
+    cfg = load_machine_config(task.machine, **task.machine_overrides)
+    seed = SEED_OFFSET.get(task.machine, 0) + int(task.seed)
+    # the noise stream depends on the task too, so methods do not share noise
+    noise_seed = int(task.key[:8], 16)
+    machine = Machine(cfg, seed=seed, noise_seed=noise_seed, bpm_resolution=task.bpm_resolution)
+    iface = InProcessMachine(machine)
+    ex0, ey0 = machine.initial_emittance()
+    history = []
+    settings = settings_for(task)
+    error = None
+    if settings is not None:
+        def progress(ev):
+            _, fin = machine.track_truth()  # noise-free truth; does not touch the BPM noise stream
+            history.append(dict(window=ev.window, s=float(machine.lattice.quad_s[ev.first_corrector]),
+                                pulses=ev.pulses_used, method=ev.method,
+                                emittance_y=_final_emittance(machine, fin)))
+        try:
+            run_correction(iface, settings, progress=progress)
+        except Exception as exc:  # a diverging run is a result, not a crash of the study
+            error = f"{type(exc).__name__}: {exc}"
+    s, ex, ey = machine.emittance_profile()
+    step = max(1, len(s) // 64)
+    out = dict(dataclasses.asdict(task), key=task.key, machine_seed=seed,
+               emittance_x_initial=ex0, emittance_y_initial=ey0,
+               emittance_x=_nan_to_none(ex[-1]), emittance_y=_nan_to_none(ey[-1]),
+               profile_s=s[::step].tolist(), profile_y=[_nan_to_none(v) for v in ey[::step]],
+               profile_x=[_nan_to_none(v) for v in ex[::step]],
+               pulses=iface.pulses_used(), windows=len(history), history=history,
+               wall_s=time.perf_counter() - t0, error=error)
+    return out
+
+
+def _final_emittance(machine, fin):
+    from . import kernels
+    return _nan_to_none(kernels.projected_emittance(fin["weight"], fin["energy"], fin["y"], fin["yp"], fin["sigy"]))
+
+
+def _nan_to_none(v):
+    v = float(v)
+    return None if not math.isfinite(v) else v
+
+
+def make_tasks(machines, recipes, seeds, resolutions, overrides=None, machine_overrides=None) -> list[Task]:
+    for r in recipes:
+        if r not in RECIPES:
+            raise ValueError(f"unknown recipe {r!r}; known: {sorted(RECIPES)}")
+    return [Task(m, r, int(s), float(res), dict(overrides or {}), dict(machine_overrides or {}))
+            for m in machines for res in resolutions for s in seeds for r in recipes]
+
+
+def load_results(path: str) -> list[dict]:
+    if not os.path.exists(path):
+        return []
+    out = []
+    with open(path, "r", encoding="utf-8") as fh:
+        for line in fh:
+            line = line.strip()
+            if line:
+                try:
+                    out.append(json.loads(line))
+                except json.JSONDecodeError:
+                    pass  # a line cut by an interruption: that task reruns
+    return out
+
+
+def run_study(tasks: list[Task], out_dir: str, workers: int | None = None, scheduler: str | None = None,
+              progress_bar: bool = True) -> list[dict]:
+    """Run the tasks not yet in out_dir/results.jsonl; returns all results."""
+    os.makedirs(out_dir, exist_ok=True)
+    path = os.path.join(out_dir, "results.jsonl")
+    done = {r["key"] for r in load_results(path)}
+    todo = [t for t in tasks if t.key not in done]
+    if todo:
+        _execute(todo, path, workers, scheduler, progress_bar)
+    keys = {t.key for t in tasks}
+    return [r for r in load_results(path) if r["key"] in keys]
+
+
+def _execute(todo, path, workers, scheduler, progress_bar):
+    from dask.distributed import Client, LocalCluster, as_completed
+    from tqdm import tqdm
+
+    cluster = None
+    if scheduler:
+        client = Client(scheduler)
+    else:
+        n = workers or os.cpu_count() or 1
+        # processes, one thread each: the kernel holds the GIL while in numba
+        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None)
+        client = Client(cluster)
+    try:
+        futures = client.map(run_task, [dataclasses.asdict(t) for t in todo], pure=False)
+        bar = tqdm(total=len(todo), desc="study", disable=not progress_bar)
+        with open(path, "a", encoding="utf-8") as fh:
+            for fut in as_completed(futures):
+                res = fut.result()
+                fh.write(json.dumps(res) + "\n")
+                fh.flush()  # one finished task is never lost
+                bar.update(1)
+        bar.close()
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+
+
+def summarize(results: list[dict]) -> list[dict]:
+    """Median, 10th and 90th percentile of final gamma eps_y per (machine, recipe, resolution)."""
+    groups: dict[tuple, list[dict]] = {}
+    for r in results:
+        groups.setdefault((r["machine"], r["recipe"], r["bpm_resolution"],
+                           json.dumps(r.get("overrides", {}), sort_keys=True)), []).append(r)
+    rows = []
+    for (machine, recipe, res, ov), rs in sorted(groups.items()):
+        ey = np.array([np.inf if r["emittance_y"] is None else r["emittance_y"] for r in rs])
+        rows.append(dict(machine=machine, recipe=recipe, bpm_resolution=res, overrides=json.loads(ov),
+                         n=len(rs), median=float(np.median(ey)), p10=float(np.percentile(ey, 10)),
+                         p90=float(np.percentile(ey, 90)), lost=int(np.sum(~np.isfinite(ey))),
+                         initial=float(rs[0]["emittance_y_initial"]),
+                         windows=float(np.median([r["windows"] for r in rs])),
+                         pulses=float(np.median([r["pulses"] for r in rs])),
+                         wall_s=float(np.median([r["wall_s"] for r in rs]))))
+    return rows
+
+
+def write_summary(results: list[dict], out_dir: str) -> list[str]:
+    rows = summarize(results)
+    files = [os.path.join(out_dir, n) for n in ("summary.json", "summary.csv", "summary.md")]
+    with open(files[0], "w", encoding="utf-8") as fh:
+        json.dump(rows, fh, indent=1)
+    cols = ["machine", "recipe", "bpm_resolution", "n", "median", "p10", "p90", "lost", "initial",
+            "windows", "pulses", "wall_s", "overrides"]
+    with open(files[1], "w", encoding="utf-8") as fh:
+        fh.write(",".join(cols) + "\n")
+        for r in rows:
+            fh.write(",".join(json.dumps(r[c]) if c == "overrides" else str(r[c]) for c in cols) + "\n")
+    with open(files[2], "w", encoding="utf-8") as fh:
+        fh.write("| machine | method | BPM res. [um] | overrides | n | median gamma eps_y [1e-8 m rad] "
+                 "| p10 | p90 | lost | windows | pulses |\n|---|---|---|---|---|---|---|---|---|---|---|\n")
+        for r in rows:
+            ov = ", ".join(f"{k}={v}" for k, v in r["overrides"].items()) or "-"
+            fh.write(f"| {r['machine']} | {r['recipe']} | {r['bpm_resolution'] * 1e6:g} | {ov} | {r['n']} "
+                     f"| {_e8(r['median'])} | {_e8(r['p10'])} | {_e8(r['p90'])} | {r['lost']} "
+                     f"| {r['windows']:.0f} | {r['pulses']:.0f} |\n")
+    return files
+
+
+def _e8(v):
+    return "lost" if not math.isfinite(v) else f"{v / 1e-8:.3g}"
+
+
+def plot_study(results: list[dict], out_dir: str) -> list[str]:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    files = []
+    by = {}
+    for r in results:
+        by.setdefault((r["machine"], r["bpm_resolution"]), {}).setdefault(r["recipe"], []).append(r)
+    for (machine, res), recipes in sorted(by.items()):
+        tag = f"{machine}_res{res * 1e6:g}um"
+        fig, ax = plt.subplots(figsize=(8, 5))
+        for name, rs in sorted(recipes.items()):
+            prof = np.array([[np.nan if v is None else v for v in r["profile_y"]] for r in rs])
+            ax.semilogy(rs[0]["profile_s"], np.nanmedian(prof, axis=0), label=f"{name} (n={len(rs)})")
+        ax.set_xlabel("s [m]")
+        ax.set_ylabel(r"median $\gamma\epsilon_y$ [m rad]")
+        ax.set_title(f"machine {machine}, BPM resolution {res * 1e6:g} um: emittance along the linac")
+        ax.legend(fontsize=8)
+        files.append(_save(fig, out_dir, f"emittance_vs_s_{tag}.png"))
+
+        fig, ax = plt.subplots(figsize=(8, 5))
+        names = sorted(recipes)
+        data = [[(r["emittance_y"] or np.inf) for r in recipes[n]] for n in names]
+        for i, d in enumerate(data):
+            d = np.array(d)
+            ax.scatter(np.full(d.size, i) + np.linspace(-0.15, 0.15, d.size), np.where(np.isfinite(d), d, np.nan),
+                       s=12)
+            ax.hlines(np.median(d), i - 0.3, i + 0.3, color="k")
+        ax.set_yscale("log")
+        ax.set_xticks(range(len(names)), names, rotation=30, ha="right")
+        ax.set_ylabel(r"final $\gamma\epsilon_y$ [m rad]")
+        ax.set_title(f"machine {machine}: final emittance per method (line: median)")
+        files.append(_save(fig, out_dir, f"final_emittance_{tag}.png"))
+
+        fig, ax = plt.subplots(figsize=(8, 5))
+        for name, rs in sorted(recipes.items()):
+            hist = [r["history"] for r in rs if r["history"]]
+            if not hist:
+                continue
+            n = min(len(h) for h in hist)
+            vals = np.array([[np.nan if e["emittance_y"] is None else e["emittance_y"] for e in h[:n]] for h in hist])
+            ax.semilogy(np.arange(1, n + 1), np.nanmedian(vals, axis=0), label=name)
+        ax.set_xlabel("window iteration")
+        ax.set_ylabel(r"median final $\gamma\epsilon_y$ [m rad]")
+        ax.set_title(f"machine {machine}: emittance at the linac end vs iteration")
+        ax.legend(fontsize=8)
+        files.append(_save(fig, out_dir, f"emittance_vs_iteration_{tag}.png"))
+    return files
+
+
+def _save(fig, out_dir, name):
+    path = os.path.join(out_dir, name)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    import matplotlib.pyplot as plt
+    plt.close(fig)
+    return path
