@@ -311,7 +311,7 @@ class Machine:
         return sig[0], sig[1]
 
     def _track(self, c: Condition, cx, cy, misalignment: Misalignment, want_profile=False,
-               want_snap=False, upto_bpm: int | None = None):
+               want_snap=False, upto_bpm: int | None = None, aperture: float | None = None):
         lat = self.lattice
         rf, loss, factor, e0, wake, strength = self._longitudinal(c)
         n = e0.size
@@ -332,7 +332,8 @@ class Machine:
                       lat.struct_length,
                       strength, m.quad_dx, m.quad_dy, cx * design_e, cy * design_e,
                       factor, m.struct_dx, m.struct_dy, rf, loss, wake,
-                      m.bpm_dx, m.bpm_dy, self.cfg.iris_radius, self._mslice, self.bunch.n_slices,
+                      m.bpm_dx, m.bpm_dy, self.cfg.iris_radius if aperture is None else aperture,
+                      self._mslice, self.bunch.n_slices,
                       energy, x, xp, y, yp, sigx, sigy, weight,
                       0, True, want_profile,
                       out["bx"], out["by"], out["bt"], out["ex"], out["ey"], snap, want_snap)
@@ -345,7 +346,9 @@ class Machine:
             return self._cache[c]
         lat = self.lattice
         zero = np.zeros(lat.n_quads)
-        out, fin, snap = self._track(c, zero, zero, self.misalignment, want_snap=True)
+        # the linear model is the loss-free solution (exact where nothing is lost), so
+        # its base is tracked without aperture; pulses that could lose beam are tracked
+        out, fin, snap = self._track(c, zero, zero, self.misalignment, want_snap=True, aperture=1e300)
         rf, loss, factor, _e0, wake, strength = self._longitudinal(c)
         nb, nq, n = lat.n_bpms, lat.n_quads, self._mweight.size
         rx, ry = np.zeros((nb, nq)), np.zeros((nb, nq))
@@ -396,7 +399,7 @@ class Machine:
             by = lm.base_y[:n_read] + lm.resp_y[:n_read] @ s.corrector_y
             # the linear model is exact while nothing is lost; large centroids hint at
             # losses (not linear), so such pulses are tracked instead
-            if np.all(np.isfinite(bx)) and np.all(np.isfinite(by)) and np.all(lm.weight == self._mweight) and \
+            if np.all(np.isfinite(bx)) and np.all(np.isfinite(by)) and \
                     max(np.max(np.abs(bx + m.bpm_dx[:n_read])), np.max(np.abs(by + m.bpm_dy[:n_read]))) \
                     < self.cfg.linear_guard:
                 if upto_bpm is None:

@@ -1,0 +1,149 @@
+"""Machine API behaviour: linear pulses equal tracking, bad settings change nothing,
+noise, beam loss, reproducibility, misalignment files and export."""
+import json
+
+import numpy as np
+import pytest
+
+from clic_vacc.config import load_machine_config
+from clic_vacc.errors import Misalignment
+from clic_vacc.export import export_machine, rebuild_offsets
+from clic_vacc.machine import Machine, SettingError
+
+
+@pytest.fixture(scope="module")
+def short_cfg():
+    return load_machine_config("A", final_energy=30e9, bpm_resolution=0.0)
+
+
+def corrected_state(m, scale=1.0):
+    """Kicks that roughly cancel the quadrupole offsets (a steered machine, within the guard)."""
+    ky = np.clip(m.lattice.quad_k1l * m.misalignment.quad_dy * scale, -9e-5, 9e-5)
+    kx = np.clip(-m.lattice.quad_k1l * m.misalignment.quad_dx * scale, -9e-5, 9e-5)
+    m.set_corrector_kicks(x=kx, y=ky)
+
+
+@pytest.mark.parametrize("condition", [
+    {}, {"population": 0.6e9}, {"delta": 0.01}, {"delta": -0.01, "population": 0.6e9},
+    {"scale": (1.01, 0.99)},
+])
+def test_linear_pulse_equals_tracking(short_cfg, condition):
+    m = Machine(short_cfg.replace(structure_offset_rms=0.0), seed=5)
+    corrected_state(m)
+    if "population" in condition:
+        m.set_bunch_population(condition["population"])
+    if "delta" in condition:
+        m.set_energy_offset(condition["delta"])
+    if "scale" in condition:
+        m.set_quad_scaling(*condition["scale"])
+    lin = m.pulse()
+    assert not lin.tracked, "this state should be within the linear guard"
+    m.set_corrector_kicks(y=m.corrector_kicks()[1] + 1e-7)  # new kicks reuse the same responses
+    lin2 = m.pulse()
+    trk2 = m.pulse(force_tracking=True)
+    assert not lin2.tracked and trk2.tracked
+    scale = np.max(np.abs(trk2.bpm_y))
+    assert np.max(np.abs(lin2.bpm_y - trk2.bpm_y)) < 1e-9 * scale
+    assert np.max(np.abs(lin2.bpm_x - trk2.bpm_x)) < 1e-9 * np.max(np.abs(trk2.bpm_x))
+    assert lin2.truth.emittance_y == pytest.approx(trk2.truth.emittance_y, rel=1e-9)
+    assert lin2.truth.emittance_x == pytest.approx(trk2.truth.emittance_x, rel=1e-9)
+
+
+def test_partial_read_matches_full_read(short_cfg):
+    m = Machine(short_cfg, seed=2)
+    full = m.pulse(force_tracking=True)
+    part = m.pulse(force_tracking=True, upto_bpm=40)
+    assert np.array_equal(part.bpm_y[:41], full.bpm_y[:41])
+    assert np.all(np.isnan(part.bpm_y[41:])) and not part.valid[41:].any()
+
+
+@pytest.mark.parametrize("call, message", [
+    (lambda m: m.set_corrector_kicks(y=np.full(m.n_correctors, np.nan)), "NaN"),
+    (lambda m: m.set_corrector_kicks(y=np.zeros(3)), "expected"),
+    (lambda m: m.set_corrector_kicks(y=np.full(m.n_correctors, 1.0)), "limit"),
+    (lambda m: m.set_corrector_kicks(y=[1e-6], indices=[10 ** 6]), "out of range"),
+    (lambda m: m.set_bunch_population(-1e9), "population"),
+    (lambda m: m.set_bunch_population(float("inf")), "population"),
+    (lambda m: m.set_energy_offset(0.5), "energy offset"),
+    (lambda m: m.set_energy_offset(0.01, mode="sideways"), "mode"),
+    (lambda m: m.set_quad_scaling(float("nan"), 1.0), "scaling"),
+    (lambda m: m.set_quad_scaling(3.0, 1.0), "scaling"),
+])
+def test_bad_settings_are_rejected_and_change_nothing(short_cfg, call, message):
+    m = Machine(short_cfg, seed=1)
+    m.set_corrector_kicks(y=np.full(m.n_correctors, 1e-6))
+    before = (m.corrector_kicks(), m.condition, m.settings_revision)
+    with pytest.raises(SettingError, match=message):
+        call(m)
+    after = (m.corrector_kicks(), m.condition, m.settings_revision)
+    assert np.array_equal(before[0][0], after[0][0]) and np.array_equal(before[0][1], after[0][1])
+    assert before[1:] == after[1:]
+
+
+def test_named_partial_update(short_cfg):
+    m = Machine(short_cfg, seed=1)
+    m.set_corrector_kicks(y=[2e-6, -3e-6], indices=[4, 7])
+    ky = m.corrector_kicks()[1]
+    assert ky[4] == 2e-6 and ky[7] == -3e-6 and np.count_nonzero(ky) == 2
+
+
+def test_bpm_noise_has_the_resolution_and_is_fresh_each_pulse(short_cfg):
+    m = Machine(short_cfg.replace(bpm_resolution=1e-6), seed=1)
+    a, b = m.pulse(), m.pulse()
+    assert a.pulse_id + 1 == b.pulse_id
+    d = (a.bpm_y - b.bpm_y) / np.sqrt(2)
+    assert np.std(d) == pytest.approx(1e-6, rel=0.15)
+    assert np.allclose(a.truth.centroid_y, b.truth.centroid_y)
+
+
+def test_beam_loss_makes_readings_invalid(short_cfg):
+    m = Machine(short_cfg.replace(corrector_limit=1e-2), seed=1)
+    m.set_corrector_kicks(y=np.r_[2e-3, np.zeros(m.n_correctors - 1)])
+    p = m.pulse()
+    assert p.tracked
+    assert not p.valid[-1] and np.isnan(p.bpm_y[-1])
+    assert p.truth.transmission[-1] < 0.5
+
+
+def test_same_seed_same_machine_other_seed_other_machine(short_cfg):
+    a, b, c = Machine(short_cfg, seed=7), Machine(short_cfg, seed=7), Machine(short_cfg, seed=8)
+    assert np.array_equal(a.misalignment.struct_dy, b.misalignment.struct_dy)
+    assert np.array_equal(a.pulse().bpm_y, b.pulse().bpm_y)
+    assert not np.array_equal(a.misalignment.quad_dy, c.misalignment.quad_dy)
+    rms = np.std(np.concatenate([a.misalignment.quad_dy, a.misalignment.struct_dy, a.misalignment.bpm_dy]))
+    assert rms == pytest.approx(10e-6, rel=0.1)
+
+
+@pytest.mark.parametrize("ext", [".npz", ".json"])
+def test_misalignment_file_round_trip(short_cfg, tmp_path, ext):
+    a = Machine(short_cfg, seed=3)
+    path = str(tmp_path / f"mis{ext}")
+    a.misalignment.save(path)
+    b = Machine(short_cfg, misalignment=path)
+    assert np.array_equal(a.pulse().bpm_y, b.pulse().bpm_y)
+    bad = str(tmp_path / "bad.json")
+    with open(path.replace(ext, ".json") if ext == ".json" else bad, "w") as fh:
+        json.dump({"quad_dx": [0.0]}, fh)
+    with pytest.raises(ValueError):
+        Misalignment.load(bad if ext == ".npz" else path, b.lattice)
+
+
+@pytest.mark.parametrize("ext", [".json", ".csv"])
+def test_export_round_trip(short_cfg, tmp_path, ext):
+    m = Machine(short_cfg, seed=3)
+    files = export_machine(m, str(tmp_path / f"machine{ext}"))
+    if ext == ".json":
+        doc = json.load(open(files[0]))
+        rows, beam = doc["elements"], doc["beam"]
+    else:
+        import csv
+        rows = list(csv.DictReader(open(files[0])))
+        beam = list(csv.DictReader(open(files[1])))
+    off = rebuild_offsets(rows)
+    assert np.allclose(off["quadrupole_dy"], m.misalignment.quad_dy)
+    assert np.allclose(off["structure_dx"], m.misalignment.struct_dx)
+    assert np.allclose(off["bpm_dy"], m.misalignment.bpm_dy)
+    assert len(rows) == m.lattice.element_type.size
+    assert sum(float(b["weight"]) for b in beam) == pytest.approx(1.0)
+    s_end = np.array([float(r["s_end"]) for r in rows])
+    assert s_end[-1] == pytest.approx(m.lattice.length)
