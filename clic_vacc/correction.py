@@ -39,7 +39,7 @@ RESPONSES = ("measured", "model")
 
 
 @dataclass(frozen=True)
-class TestCondition:
+class BeamCondition:
     """A test-beam condition relative to nominal: charge ratio, energy offset, chain scaling."""
 
     charge_ratio: float = 1.0
@@ -48,7 +48,7 @@ class TestCondition:
     scale_d: float = 1.0
 
 
-NOMINAL = TestCondition()
+NOMINAL = BeamCondition()
 
 
 @dataclass
@@ -143,30 +143,30 @@ class CorrectionSettings:
                 return dataclasses.replace(self, schedule=[], **e.overrides)
         return dataclasses.replace(self, schedule=[])
 
-    def terms(self) -> list[tuple[TestCondition, float]]:
+    def terms(self) -> list[tuple[BeamCondition, float]]:
         """(test condition, weight) of every difference term of the method."""
         d, q = self.delta, self.charge_ratio
         m = self.method
         if m == "one-to-one":
             return []
         if m == "DFS":
-            return [(TestCondition(energy_offset=d), self.weight_diff)]
+            return [(BeamCondition(energy_offset=d), self.weight_diff)]
         if m == "DFS-quad":
-            return [(TestCondition(scale_f=1 + d, scale_d=1 + d), self.weight_diff)]
+            return [(BeamCondition(scale_f=1 + d, scale_d=1 + d), self.weight_diff)]
         if m == "WFS":
-            return [(TestCondition(scale_f=1 + d, scale_d=1 - d), self.weight_diff)]
+            return [(BeamCondition(scale_f=1 + d, scale_d=1 - d), self.weight_diff)]
         if m == "MW":
-            return [(TestCondition(charge_ratio=q), self.weight_diff)]
+            return [(BeamCondition(charge_ratio=q), self.weight_diff)]
         if m == "DF+WF":
-            return [(TestCondition(energy_offset=d), self.weight_disp),
-                    (TestCondition(scale_f=1 + d, scale_d=1 - d), self.weight_wake)]
+            return [(BeamCondition(energy_offset=d), self.weight_disp),
+                    (BeamCondition(scale_f=1 + d, scale_d=1 - d), self.weight_wake)]
         if m == "MW+DF":
-            return [(TestCondition(charge_ratio=q), self.weight_wake),
-                    (TestCondition(energy_offset=d), self.weight_disp)]
+            return [(BeamCondition(charge_ratio=q), self.weight_wake),
+                    (BeamCondition(energy_offset=d), self.weight_disp)]
         if m == "DW":
             # seed eq. 3: both signs of delta, each compared with the nominal beam
-            return [(TestCondition(charge_ratio=q, energy_offset=d), self.weight_diff),
-                    (TestCondition(charge_ratio=q, energy_offset=-d), self.weight_diff)]
+            return [(BeamCondition(charge_ratio=q, energy_offset=d), self.weight_diff),
+                    (BeamCondition(charge_ratio=q, energy_offset=-d), self.weight_diff)]
         raise ValueError(m)
 
 
@@ -256,7 +256,8 @@ def solve_window(blocks: list[tuple[np.ndarray, np.ndarray, float]], svd_cut: fl
         return np.zeros(A.shape[1])
     keep = s > svd_cut * s[0]
     ridge = tikhonov * s[0] ** 2
-    inv = np.where(keep, s / (s ** 2 + ridge), 0.0)
+    inv = np.zeros_like(s)
+    inv[keep] = s[keep] / (s[keep] ** 2 + ridge)
     return -(vt.T * inv) @ (u.T @ b)
 
 
@@ -272,10 +273,10 @@ class _Measurement:
         self.iface = iface
         self.s = settings
         # condition -> corrector -> (column x, column y, last BPM read)
-        self.columns: dict[TestCondition, dict[int, tuple[np.ndarray, np.ndarray, int]]] = {}
-        self.current: TestCondition | None = None
+        self.columns: dict[BeamCondition, dict[int, tuple[np.ndarray, np.ndarray, int]]] = {}
+        self.current: BeamCondition | None = None
 
-    def set_condition(self, c: TestCondition):
+    def set_condition(self, c: BeamCondition):
         if c == self.current:
             return
         lay = self.iface.layout
@@ -283,11 +284,11 @@ class _Measurement:
                                  energy_offset=c.energy_offset, quad_scaling=(c.scale_f, c.scale_d))
         self.current = c
 
-    def read(self, c: TestCondition, upto_bpm: int) -> Acquisition:
+    def read(self, c: BeamCondition, upto_bpm: int) -> Acquisition:
         self.set_condition(c)
         return self.iface.acquire(self.s.pulses, upto_bpm=upto_bpm)
 
-    def measured_columns(self, c: TestCondition, correctors: np.ndarray, kicks_x, kicks_y, need_upto: int,
+    def measured_columns(self, c: BeamCondition, correctors: np.ndarray, kicks_x, kicks_y, need_upto: int,
                          upto_bpm: int):
         """Response columns (x, y) [m/rad] of `correctors` under condition c,
         valid at least to BPM `need_upto`; new measurements read to `upto_bpm`."""
@@ -311,7 +312,7 @@ class _Measurement:
         ry = np.stack([have[j][1] for j in correctors], axis=1)
         return rx, ry
 
-    def model_columns(self, c: TestCondition, correctors: np.ndarray):
+    def model_columns(self, c: BeamCondition, correctors: np.ndarray):
         rx, ry = self.iface.model.response(c.energy_offset, c.scale_f, c.scale_d)
         return rx[:, correctors], ry[:, correctors]
 

@@ -1,0 +1,136 @@
+"""Correction library on a short linac (about 430 m, 9 -> 40 GeV)."""
+import numpy as np
+import pytest
+
+from clic_vacc.config import load_machine_config
+from clic_vacc.correction import (CorrectionSettings, NoValidReadings, BeamCondition, _Measurement,
+                                  run_correction, solve_window, windows_for)
+from clic_vacc.interface import InProcessMachine
+from clic_vacc.machine import Machine
+
+SEEDS = (1, 2, 3)
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    return load_machine_config("A", final_energy=40e9)
+
+
+def corrected(cfg, seed, **settings):
+    m = Machine(cfg, seed=seed)
+    res = run_correction(InProcessMachine(m), CorrectionSettings(**settings))
+    return m.pulse(force_tracking=True).truth.emittance_y, res
+
+
+@pytest.fixture(scope="module")
+def uncorrected(cfg):
+    return {s: Machine(cfg, seed=s).pulse(force_tracking=True).truth.emittance_y for s in SEEDS}
+
+
+@pytest.fixture(scope="module")
+def initial(cfg):
+    return Machine(cfg, seed=None).initial_emittance()[1]
+
+
+def growth(e, e0):
+    return e / e0 - 1.0
+
+
+# stated factors: median (3 seeds) growth reduction against the uncorrected machine,
+# whose vertical emittance grows by about 1e4 here. Measured when written: one-to-one 183,
+# DFS 510, DFS-quad 198, WFS 408, DF+WF 279, MW 5959, MW+DF 4359, DW 19927; the bounds
+# keep a margin of 2-4 for noise. Methods that see the wakefield must do far better.
+@pytest.mark.parametrize("method, factor", [
+    ("one-to-one", 50.0), ("DFS", 100.0), ("DFS-quad", 50.0), ("WFS", 100.0), ("DF+WF", 100.0),
+    ("MW", 1000.0), ("MW+DF", 1000.0), ("DW", 5000.0),
+])
+def test_each_method_reduces_growth(cfg, uncorrected, initial, method, factor):
+    ratios = []
+    for s in SEEDS:
+        e, res = corrected(cfg, s, method=method)
+        assert res.pulses_used > 0 and len(res.windows) >= 5
+        ratios.append(growth(uncorrected[s], initial) / growth(e, initial))
+    assert np.median(ratios) > factor, ratios
+
+
+def test_dw_beats_one_to_one(cfg):
+    for s in SEEDS:
+        dw, _ = corrected(cfg, s, method="DW")
+        oto, _ = corrected(cfg, s, method="one-to-one")
+        assert dw < 0.5 * oto
+
+
+def test_same_seed_gives_identical_results(cfg):
+    a, ra = corrected(cfg, 2, method="DW")
+    b, rb = corrected(cfg, 2, method="DW")
+    assert a == b and np.array_equal(ra.kicks_y, rb.kicks_y) and ra.pulses_used == rb.pulses_used
+
+
+def test_measured_responses_equal_design_optics_in_wake_free_noise_free_machine():
+    cfg = load_machine_config("A", final_energy=40e9, n_slices=1, n_energies=1, energy_spread=0.0,
+                              transverse_wake=False, longitudinal_wake=False, bpm_resolution=0.0)
+    m = Machine(cfg, seed=4)
+    iface = InProcessMachine(m)
+    meas = _Measurement(iface, CorrectionSettings())
+    corr = np.array([0, 7, 30, 60])
+    kx, ky = m.corrector_kicks()
+    last = m.n_bpms - 1
+    for cond in (BeamCondition(), BeamCondition(energy_offset=0.01), BeamCondition(scale_f=1.01, scale_d=0.99)):
+        rx, ry = meas.measured_columns(cond, corr, kx, ky, last, last)
+        mx, my = meas.model_columns(cond, corr)
+        for r, mod in ((rx, mx), (ry, my)):
+            assert np.max(np.abs(r - mod)) < 1e-6 * np.max(np.abs(mod))
+
+
+def test_solver_handles_rank_deficient_windows():
+    rng = np.random.default_rng(0)
+    a = rng.normal(size=(30, 4))
+    a = np.c_[a, a[:, 0]]  # fifth corrector identical to the first
+    theta = np.array([1.0, -2.0, 0.5, 0.0, 0.0])
+    b = -a @ theta
+    dk = solve_window([(a, b, 1.0)], svd_cut=1e-6)
+    assert np.allclose(a @ dk, -b, atol=1e-9)  # fits exactly
+    assert dk[0] == pytest.approx(dk[4])  # minimum norm splits the degenerate pair
+    # NaN rows (invalid BPMs) are dropped, all-invalid raises
+    b2 = b.copy(); b2[:5] = np.nan
+    assert np.allclose(a[5:] @ solve_window([(a, b2, 1.0)], 1e-6), -b[5:], atol=1e-9)
+    with pytest.raises(NoValidReadings):
+        solve_window([(a, np.full(30, np.nan), 1.0)], 1e-6)
+
+
+def test_corrector_limits_are_respected(cfg):
+    m = Machine(cfg.replace(corrector_limit=2e-6), seed=1)
+    res = run_correction(InProcessMachine(m), CorrectionSettings(method="one-to-one"))
+    assert np.max(np.abs(res.kicks_y)) <= 2e-6 and np.max(np.abs(res.kicks_x)) <= 2e-6
+    assert np.any(np.abs(res.kicks_y) == 2e-6)  # the clamp was reached
+
+
+def test_schedule_switches_method_along_the_linac(cfg):
+    m = Machine(cfg, seed=1)
+    settings = CorrectionSettings(method="DW", schedule=[{"until_s": 200.0, "method": "DW"},
+                                                         {"until_s": 1e9, "method": "MW", "weight_abs": 10.0}])
+    res = run_correction(InProcessMachine(m), settings)
+    methods = {(w["s"] < 200.0, w["method"]) for w in res.windows}
+    assert methods == {(True, "DW"), (False, "MW")}
+
+
+def test_windows_follow_the_seed_geometry(cfg):
+    m = Machine("A", seed=None)
+    wins = windows_for(InProcessMachine(m).layout, CorrectionSettings())
+    corr0, bpm0 = wins[0]
+    assert len(corr0) == 18 and len(bpm0) >= 50
+    assert wins[1][0][0] - corr0[0] == 9  # overlap of 9 correctors
+    # every corrector of every window has BPMs downstream inside the window
+    s_c, s_b = m.lattice.quad_s, m.lattice.bpm_s
+    assert all(s_c[c[-1]] < s_b[b[-1]] for c, b in wins)
+    assert wins[-1][0][-1] == m.n_correctors - 1 or s_c[-1] > s_b[-1]
+
+
+def test_model_responses_run_and_settings_are_validated(cfg):
+    m = Machine(cfg, seed=1)
+    res = run_correction(InProcessMachine(m), CorrectionSettings(method="one-to-one", response="model"))
+    assert res.pulses_used < 200  # no response measurement
+    for bad in ({"method": "XYZ"}, {"gain": 0}, {"overlap": 18}, {"delta": -1}, {"bogus": 1},
+                {"schedule": [{"until_s": 1, "method": "nope"}]}):
+        with pytest.raises(ValueError):
+            CorrectionSettings.from_dict(bad)
