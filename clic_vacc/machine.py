@@ -325,7 +325,8 @@ class Machine:
         design_e = lat.quad_energy
         m = misalignment
         cl = lat.compiled()
-        # a partial pulse stops at the last BPM read (views, no copies)
+        # a partial pulse stops at the last BPM read (views, no copies); it reports no
+        # final emittance, so it skips the beam matrices (centroids do not depend on them)
         stop = cl.action_type.size if upto_bpm is None else int(cl.bpm_action[upto_bpm]) + 1
         final_drift = cl.final_drift if upto_bpm is None else 0.0
         kernels.track(cl.action_type[:stop], cl.action_pre[:stop], cl.action_index[:stop], final_drift,
@@ -335,7 +336,7 @@ class Machine:
                       m.bpm_dx, m.bpm_dy, self.cfg.iris_radius if aperture is None else aperture,
                       self._mslice, self.bunch.n_slices,
                       energy, x, xp, y, yp, sigx, sigy, weight,
-                      0, True, want_profile,
+                      0, upto_bpm is None or want_profile, want_profile,
                       out["bx"], out["by"], out["bt"], out["ex"], out["ey"], snap, want_snap)
         final = dict(energy=energy, x=x, xp=xp, y=y, yp=yp, sigx=sigx, sigy=sigy, weight=weight)
         return out, final, snap
