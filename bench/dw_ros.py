@@ -1,0 +1,175 @@
+"""Benchmark: full-linac DW correction through ROS vs the same run offline.
+
+Machine A (3.2 km, 9 -> 250 GeV), measured responses, the default
+CorrectionSettings (seed DW set-up). Offline: InProcessMachine +
+run_correction in this process. ROS: linac_sim and dw_corrector as separate
+processes (resolved like `ros2 run` from the colcon install when it is
+built, else `python -m`), on a private ROS domain, the machine free-running
+(rate_hz 0). Times are of the correction itself (machine start-up and the
+first tracking excluded on both sides); the ROS figure is dw_corrector's
+own elapsed_s from its summary.
+
+    python bench/dw_ros.py [--machine A] [--seed 1] [--latency 0] [--pulses 1]
+
+Last line: ``dw_ros_s: <seconds>``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import random
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parent.parent
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+
+
+def _command(exe: str, params: dict) -> list[str]:
+    """`ros2 run clic_vacc <exe> --ros-args -p ...` (test/ros_helpers.py), or
+    `python -m clic_vacc_nodes.<exe>` if the colcon install is not built."""
+    sys.path.insert(0, str(REPO / "test"))
+    from ros_helpers import Ros2RunError, ros2_run_path
+
+    try:
+        cmd = [str(ros2_run_path(exe))]
+    except Ros2RunError:
+        cmd = [sys.executable, "-m", f"clic_vacc_nodes.{exe}"]
+    return cmd + ["--ros-args"] + [a for k, v in params.items() for a in ("-p", f"{k}:={v}")]
+
+
+def offline(args):
+    from clic_vacc.correction import CorrectionSettings, run_correction
+    from clic_vacc.interface import InProcessMachine
+    from clic_vacc.machine import Machine
+
+    m = Machine(args.machine, seed=args.seed)
+    e0 = m.initial_emittance()[1]
+    unc = m.pulse().truth.emittance_y  # also builds the linear model / compiles
+    t0 = time.perf_counter()
+    res = run_correction(InProcessMachine(m, latency=args.latency), CorrectionSettings(pulses=args.pulses))
+    dt = time.perf_counter() - t0
+    return dt, res, e0, unc, m.pulse().truth.emittance_y
+
+
+def truth_for(args, kx, ky) -> float:
+    from clic_vacc.machine import Machine
+
+    m = Machine(args.machine, seed=args.seed)
+    m.set_corrector_kicks(x=kx, y=ky)
+    return m.pulse().truth.emittance_y
+
+
+def ros(args, workdir: Path):
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.signals import SignalHandlerOptions
+    from std_msgs.msg import Float64MultiArray, String
+
+    from clic_vacc_nodes import conversions as cv
+
+    env = dict(os.environ)
+    env.setdefault("ROS_DOMAIN_ID", str(random.randint(20, 99)))
+    env.pop("ROS_LOCALHOST_ONLY", None)
+    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    env["PYTHONUNBUFFERED"] = "1"
+    env["ROS_LOG_DIR"] = str(workdir / "ros_log")
+    ctx = Context()
+    rclpy.init(context=ctx, domain_id=int(env["ROS_DOMAIN_ID"]), signal_handler_options=SignalHandlerOptions.NO)
+    node = rclpy.create_node("dw_ros_bench", context=ctx)
+    got = {}
+    cond = threading.Condition()
+
+    def keep(key):
+        def cb(msg):
+            with cond:
+                got[key] = msg
+                cond.notify_all()
+        return cb
+
+    node.create_subscription(String, cv.TOPIC_SUMMARY, keep("summary"), cv.LATCHED_QOS)
+    node.create_subscription(Float64MultiArray, cv.TOPIC_BPM_Y, keep("bpm"), cv.STREAM_SUB_QOS)
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(node)
+    spin = threading.Thread(target=lambda: _spin(ex), daemon=True)
+    spin.start()
+    sim_log = open(workdir / "linac_sim.log", "w")
+    sim = subprocess.Popen(_command("linac_sim", dict(machine=args.machine, seed=args.seed, rate_hz=0.0,
+                                                      latency_pulses=args.latency)),
+                           env=env, cwd=workdir, stdout=sim_log, stderr=subprocess.STDOUT)
+    dw = None
+    try:
+        with cond:
+            if not cond.wait_for(lambda: "bpm" in got, timeout=300):
+                raise RuntimeError(f"linac_sim never pulsed; see {workdir / 'linac_sim.log'}")
+        t0 = time.perf_counter()
+        with open(workdir / "dw_corrector.log", "w") as dw_log:
+            dw = subprocess.Popen(_command("dw_corrector", dict(pulses=args.pulses, linger_s=1.0, timeout_s=60.0)),
+                                  env=env, cwd=workdir, stdout=dw_log, stderr=subprocess.STDOUT)
+            rc = dw.wait(args.timeout)
+        wall = time.perf_counter() - t0
+        if rc != 0:
+            raise RuntimeError(f"dw_corrector exit {rc}; see {workdir / 'dw_corrector.log'}")
+        with cond:
+            cond.wait_for(lambda: "summary" in got, timeout=10)
+        summary = json.loads(got["summary"].data)
+    finally:
+        for p in (dw, sim):
+            if p is not None and p.poll() is None:
+                p.send_signal(signal.SIGINT)
+                try:
+                    p.wait(20)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+        sim_log.close()
+        ex.shutdown(timeout_sec=1.0)
+        node.destroy_node()
+        rclpy.try_shutdown(context=ctx)
+    return summary, wall
+
+
+def _spin(ex):
+    try:
+        ex.spin()
+    except Exception:  # noqa: BLE001
+        pass
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--machine", default="A")
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--latency", type=int, default=0, help="latency_pulses of the machine")
+    ap.add_argument("--pulses", type=int, default=1, help="pulses per reading")
+    ap.add_argument("--timeout", type=float, default=3600.0, help="give up on the ROS run after this [s]")
+    ap.add_argument("--out", default=str(REPO / "out" / "bench" / "dw_ros"))
+    args = ap.parse_args()
+    os.makedirs(args.out, exist_ok=True)
+    workdir = Path(tempfile.mkdtemp(prefix="run_", dir=args.out))
+    import numpy as np
+
+    t_off, res, e0, unc, off_ey = offline(args)
+    print(f"machine {args.machine} seed {args.seed}: gamma eps_y {e0:.3g} initial, {unc:.3g} uncorrected [m rad]")
+    print(f"offline DW: {t_off:.1f} s, {res.pulses_used} pulses, final gamma eps_y {off_ey:.3g} m rad")
+    summary, wall = ros(args, workdir)
+    ros_ey = truth_for(args, np.array(summary["kicks_x"]), np.array(summary["kicks_y"]))
+    t_ros = float(summary["elapsed_s"])
+    print(f"ROS DW:     {t_ros:.1f} s ({wall:.1f} s with dw_corrector start-up), {summary['pulses_used']} pulses used, "
+          f"{summary['pulses_elapsed']} machine pulses elapsed, final gamma eps_y {ros_ey:.3g} m rad "
+          f"(status {summary['status']}; logs in {workdir})")
+    print(f"ratio ROS / offline: {t_ros / t_off:.2f}")
+    print(f"dw_offline_s: {t_off:.2f}")
+    print(f"dw_ros_s: {t_ros:.2f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

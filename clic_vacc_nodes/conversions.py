@@ -1,0 +1,261 @@
+"""Topic names, QoS profiles and message <-> numpy conversions of the clic_vacc
+ROS interface (msg_docs/topics.md is the reference).
+
+Shared by the machine (`linac_sim`), the ROS adapter (`ros_machine`) and the
+tests, so the index maps of the Float64MultiArray messages live in one place.
+Only common_interfaces types are used (contract guarantee 6).
+"""
+from __future__ import annotations
+
+import array
+import json
+import math
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from std_msgs.msg import Float64MultiArray, MultiArrayDimension
+
+from clic_vacc.interface import Layout, MachineState
+
+# ------------------------------------------------------------------- topics
+TOPIC_MACHINE_CONFIG = "/clic/machine_config"
+TOPIC_LAYOUT = "/clic/layout"
+TOPIC_BPM_X = "/clic/bpm/x"
+TOPIC_BPM_Y = "/clic/bpm/y"
+TOPIC_READBACK = "/clic/corrector/readback"
+TOPIC_SETPOINT_X = "/clic/corrector/x/setpoint"
+TOPIC_SETPOINT_Y = "/clic/corrector/y/setpoint"
+TOPIC_SETPOINT_NAMED = "/clic/corrector/setpoint_named"
+TOPIC_POPULATION = "/clic/beam/bunch_population"
+TOPIC_ENERGY_OFFSET = "/clic/beam/energy_offset"
+TOPIC_QUAD_SCALING = "/clic/optics/quad_scaling"
+TOPIC_DIAGNOSTICS = "/diagnostics"
+TOPIC_TRUTH_EMITTANCE = "/clic/truth/emittance"
+TOPIC_TRUTH_PROFILE = "/clic/truth/emittance_profile"
+TOPIC_PROGRESS = "/clic/correction/progress"
+TOPIC_SUMMARY = "/clic/correction/summary"
+
+# ---------------------------------------------------------------------- QoS
+# Layout, configuration, readback, correction summary: a late joiner (or a
+# recorder / replay) gets the last message.
+LATCHED_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                         reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
+# Setpoints, beam/optics condition requests, diagnostics, progress.
+COMMAND_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+                         reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.VOLATILE)
+DIAGNOSTICS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
+                             reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.VOLATILE)
+# Per-pulse streams (BPMs, truth): sensor-data style, best effort, volatile.
+# The publisher keeps 10 samples; a subscriber should ask for a deeper queue
+# (STREAM_SUB_DEPTH) so a burst of pulses while its callback thread is busy
+# is queued instead of overwritten (keep_last drops the oldest).
+STREAM_PUB_DEPTH = 10
+STREAM_SUB_DEPTH = 200
+STREAM_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=STREAM_PUB_DEPTH,
+                        reliability=ReliabilityPolicy.BEST_EFFORT,
+                        durability=DurabilityPolicy.VOLATILE)
+STREAM_SUB_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=STREAM_SUB_DEPTH,
+                            reliability=ReliabilityPolicy.BEST_EFFORT,
+                            durability=DurabilityPolicy.VOLATILE)
+
+# ------------------------------------------------------------- BPM messages
+# data = [pulse_id, stamp_sec, stamp_nanosec, bunch_population, energy_offset,
+#         quad_scale_f, quad_scale_d, corrector_revision, reading_0 .. reading_{n-1}]
+STATE_FIELDS = ("pulse_id", "stamp_sec", "stamp_nanosec", "bunch_population", "energy_offset",
+                "quad_scale_f", "quad_scale_d", "corrector_revision")
+N_STATE = len(STATE_FIELDS)
+I_PULSE_ID, I_STAMP_SEC, I_STAMP_NSEC, I_POPULATION, I_ENERGY_OFFSET, I_SCALE_F, I_SCALE_D, \
+    I_REVISION = range(N_STATE)
+BPM_DIM_LABEL = "state+bpm"
+
+# Readback: [corrector_revision, applied_at_pulse_id, x_0..x_{m-1}, y_0..y_{m-1}]
+READBACK_HEADER = ("corrector_revision", "applied_at_pulse_id")
+PLANES = ("x", "y")
+
+
+def to_float_array(values) -> array.array:
+    """float64 values as array.array('d'): the fast path of rosidl's sequence setter."""
+    return array.array("d", np.ascontiguousarray(values, dtype=np.float64).tobytes())
+
+
+def from_float_array(data) -> np.ndarray:
+    """msg.data (array.array('d') or a list) -> float64 ndarray (a copy)."""
+    if isinstance(data, array.array):
+        return np.frombuffer(data, dtype=np.float64).copy()
+    return np.asarray(data, dtype=np.float64)
+
+
+def float_multi_array(values, label: str = "", dims: Sequence[tuple[str, int]] | None = None) -> Float64MultiArray:
+    msg = Float64MultiArray()
+    msg.data = to_float_array(values)
+    n = len(msg.data)
+    for name, size in (dims if dims is not None else ([(label, n)] if label else [])):
+        msg.layout.dim.append(MultiArrayDimension(label=name, size=int(size), stride=int(size)))
+    return msg
+
+
+@dataclass(frozen=True)
+class BpmFrame:
+    """One decoded /clic/bpm/{x,y} message."""
+
+    pulse_id: int
+    stamp_ns: int
+    state: MachineState
+    readings: np.ndarray  # [m], NaN = invalid
+
+
+def bpm_message(pulse_id: int, stamp_sec: int, stamp_nanosec: int, state: MachineState,
+                readings: np.ndarray) -> Float64MultiArray:
+    head = (pulse_id, stamp_sec, stamp_nanosec, state.bunch_population, state.energy_offset,
+            state.quad_scale_f, state.quad_scale_d, state.corrector_revision)
+    values = np.concatenate([np.asarray(head, dtype=np.float64), np.asarray(readings, dtype=np.float64)])
+    return float_multi_array(values, BPM_DIM_LABEL)
+
+
+def decode_bpm(msg: Float64MultiArray, n_bpms: int | None = None) -> BpmFrame:
+    d = from_float_array(msg.data)
+    if d.size < N_STATE or (n_bpms is not None and d.size != N_STATE + n_bpms):
+        raise ValueError(f"BPM message of {d.size} values, expected {N_STATE} + n_bpms")
+    return BpmFrame(int(d[I_PULSE_ID]), int(d[I_STAMP_SEC]) * 1_000_000_000 + int(d[I_STAMP_NSEC]),
+                    state_from_values(d), d[N_STATE:])
+
+
+def state_from_values(d) -> MachineState:
+    return MachineState(float(d[I_POPULATION]), float(d[I_ENERGY_OFFSET]), float(d[I_SCALE_F]),
+                        float(d[I_SCALE_D]), int(d[I_REVISION]))
+
+
+def readback_message(revision: int, applied_at: int, x: np.ndarray, y: np.ndarray) -> Float64MultiArray:
+    values = np.concatenate([[float(revision), float(applied_at)], x, y])
+    return float_multi_array(values, dims=[("revision+applied_at+x+y", values.size),
+                                           ("correctors", len(x))])
+
+
+def decode_readback(msg: Float64MultiArray, n_correctors: int | None = None):
+    """-> (revision, applied_at_pulse_id, x, y)."""
+    d = from_float_array(msg.data)
+    m = (d.size - 2) // 2 if n_correctors is None else n_correctors
+    if d.size != 2 + 2 * m or m < 0:
+        raise ValueError(f"readback of {d.size} values, expected 2 + 2 * {m}")
+    return int(d[0]), int(d[1]), d[2:2 + m].copy(), d[2 + m:].copy()
+
+
+# ------------------------------------------------------------------- layout
+def layout_document(layout: Layout, latency_pulses: int, chain_letters=("F", "D")) -> dict:
+    return {
+        "bpm_names": list(layout.bpm_names),
+        "bpm_s": [float(v) for v in layout.bpm_s],
+        "bpm_energy": [float(v) for v in layout.bpm_energy],
+        "corrector_names": list(layout.corrector_names),
+        "corrector_s": [float(v) for v in layout.corrector_s],
+        "corrector_energy": [float(v) for v in layout.corrector_energy],
+        "corrector_chain": [chain_letters[int(c)] for c in layout.corrector_chain],
+        "corrector_limit": float(layout.corrector_limit),
+        "nominal_bunch_population": float(layout.nominal_population),
+        "bpm_resolution": float(layout.bpm_resolution),
+        "latency_pulses": int(latency_pulses),
+        "state_fields": list(STATE_FIELDS),
+        "units": {"bpm_s": "m", "bpm_energy": "eV", "corrector_s": "m", "corrector_energy": "eV",
+                  "corrector_limit": "rad", "nominal_bunch_population": "particles per bunch",
+                  "bpm_resolution": "m", "readings": "m", "kicks": "rad"},
+    }
+
+
+def layout_from_document(doc: dict) -> tuple[Layout, int]:
+    """-> (Layout, latency_pulses)."""
+    chain = np.array([{"F": 0, "D": 1}[c] for c in doc["corrector_chain"]], dtype=np.int64)
+    lay = Layout(
+        bpm_names=list(doc["bpm_names"]), bpm_s=np.asarray(doc["bpm_s"], dtype=float),
+        bpm_energy=np.asarray(doc["bpm_energy"], dtype=float),
+        corrector_names=list(doc["corrector_names"]),
+        corrector_s=np.asarray(doc["corrector_s"], dtype=float),
+        corrector_energy=np.asarray(doc["corrector_energy"], dtype=float), corrector_chain=chain,
+        corrector_limit=float(doc["corrector_limit"]),
+        nominal_population=float(doc["nominal_bunch_population"]),
+        bpm_resolution=float(doc["bpm_resolution"]))
+    if list(doc.get("state_fields", STATE_FIELDS)) != list(STATE_FIELDS):
+        raise ValueError(f"layout state_fields {doc.get('state_fields')} differ from {list(STATE_FIELDS)}")
+    return lay, int(doc.get("latency_pulses", 0))
+
+
+def layout_json(layout: Layout, latency_pulses: int) -> str:
+    return json.dumps(layout_document(layout, latency_pulses))
+
+
+# --------------------------------------------------------------- validation
+def check_kicks(values, n: int, limit: float, what: str) -> np.ndarray:
+    """Validated copy of a full kick array, or ValueError naming the problem."""
+    v = np.asarray(values, dtype=np.float64)
+    if v.ndim != 1 or v.size != n:
+        raise ValueError(f"{what}: expected {n} values, got {v.size}")
+    bad = np.flatnonzero(~np.isfinite(v))
+    if bad.size:
+        raise ValueError(f"{what}: NaN or inf at index {int(bad[0])}")
+    over = np.flatnonzero(np.abs(v) > limit)
+    if over.size:
+        i = int(over[0])
+        raise ValueError(f"{what}: |{v[i]:.6g}| rad at index {i} beyond the corrector limit of {limit:g} rad")
+    return v.copy()
+
+
+def named_index(corrector_names: Sequence[str]) -> dict[str, tuple[str, int]]:
+    """'QF0012/y' -> ('y', 12) for every corrector and plane."""
+    out = {}
+    for i, n in enumerate(corrector_names):
+        for p in PLANES:
+            out[f"{n}/{p}"] = (p, i)
+    return out
+
+
+def check_finite_scalar(value, what: str) -> float:
+    v = float(value)
+    if not math.isfinite(v):
+        raise ValueError(f"{what}: NaN or inf")
+    return v
+
+
+def json_safe(obj):
+    """Nested structure with numpy arrays/scalars converted; NaN/inf -> None (strict JSON)."""
+    if isinstance(obj, dict):
+        return {str(k): json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_safe(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return [json_safe(v) for v in obj.tolist()]
+    if isinstance(obj, (np.floating, float)):
+        f = float(obj)
+        return f if math.isfinite(f) else None
+    if isinstance(obj, (np.integer,)):
+        return int(obj)
+    if isinstance(obj, (np.bool_,)):
+        return bool(obj)
+    return obj
+
+
+# --------------------------------------------------------------- parameters
+def parameter_descriptor(name: str, default, text: str, rng: tuple | None) -> ParameterDescriptor:
+    """Read-only descriptor with a description and, for numbers, a range."""
+    d = ParameterDescriptor(name=name, description=text, read_only=True)
+    if rng is not None:
+        if isinstance(default, float):
+            d.floating_point_range = [FloatingPointRange(from_value=float(rng[0]), to_value=float(rng[1]), step=0.0)]
+        elif isinstance(default, int) and not isinstance(default, bool):
+            d.integer_range = [IntegerRange(from_value=int(rng[0]), to_value=int(rng[1]), step=1)]
+    return d
+
+
+def parameter_usage(node_name: str, summary: Sequence[str], table) -> str:
+    """--help text: usage line, summary lines, then (name, default, text, range) rows."""
+    lines = [f"usage: {node_name} [--help] [--ros-args -p NAME:=VALUE ... | --params-file FILE]", "",
+             *summary, "", "parameters:"]
+    for name, default, text, rng in table:
+        r = f", range [{rng[0]}, {rng[1]}]" if rng else ""
+        lines.append(f"  {name} ({type(default).__name__}, default {default!r}{r})")
+        lines.append(f"      {text}")
+    return "\n".join(lines)

@@ -1,0 +1,36 @@
+# ROS 2 parameters of the dw_corrector node (beam-based alignment over ROS).
+#   dw_corrector --ros-args --params-file config/dw_corrector.yaml [-p name:=value ...]
+# (after `make build` also installed as share/clic_vacc/config/dw_corrector.yaml)
+# The names and defaults mirror clic_vacc.correction.CorrectionSettings (the
+# seed's DW set-up, measured responses); timeout_s and linger_s belong to the
+# node. Doubles need a decimal point (ROS 2 refuses an integer for a double).
+dw_corrector:
+  ros__parameters:
+    method: "DW"                    # correction method: one-to-one, DFS, DFS-quad, WFS, MW, MW+DF, DW
+    response: "measured"            # 'measured' (kick each corrector +-dtheta, central difference) or 'model' (wake-free design optics)
+    planes: "xy"                    # planes to correct: x, y or xy
+    window_correctors: 18           # correctors per window (seed: 18 quadrupoles = 9 cells)
+    window_bpms: 50                 # BPMs per window downstream of its first corrector (seed: 50)
+    bpms_cover_window: true         # extend the window's BPMs at least to the quadrupole after its last corrector
+    overlap: 9                      # correctors shared by successive windows (seed: 9)
+    weight_abs: 1.0                 # weight of the trajectory term |u0 + R0 theta|^2
+    weight_diff: 100.0              # weight of each difference term (seed: ~100)
+    weight_wake: 100.0              # MW+DF: weight of the wakefield term
+    weight_disp: 100.0              # MW+DF: weight of the dispersion term
+    delta: 0.01                     # test-beam relative energy offset / chain detuning [1]
+    charge_ratio: 0.1               # test-beam charge / nominal charge (seed: 0.1)
+    dtheta: 5.0e-06                 # response-measurement kick [rad]
+    pulses: 1                       # pulses averaged per reading
+    svd_cut: 0.0001                 # singular values below svd_cut * s_max are dropped
+    tikhonov: 0.0                   # ridge term relative to s_max^2
+    gain: 1.0                       # fraction of the computed kick change applied, (0, 1]
+    iterations: 1                   # iterations per window
+    passes: 1                       # sweeps over the whole line
+    s_start: 0.0                    # first corrector position to correct [m]
+    s_stop: .inf                    # correct correctors before this position [m] (inf = to the end)
+    schedule: "[]"                  # YAML list of {until_s: <m>, method/weight_*/iterations/gain: ...} overrides along the line; '[]' = none
+    timeout_s: 10.0                 # longest wait for the machine (layout, readback, state change, pulses) [s]
+    linger_s: 2.0                   # keep the node (and its latched summary) alive this long after the end [s]
+# Example schedule (seed, machines B and C: DW in the first half, MW from
+# about 1500 m, the trajectory term stressed near the end):
+#   schedule: "[{until_s: 1500.0, method: DW}, {until_s: 2800.0, method: MW}, {until_s: .inf, method: MW, weight_abs: 10.0}]"

@@ -1,0 +1,17 @@
+# ROS 2 parameters of the linac_sim node (the virtual CLIC main linac).
+#   linac_sim --ros-args --params-file config/linac_sim.yaml [-p name:=value ...]
+# (after `make build` also installed as share/clic_vacc/config/linac_sim.yaml)
+# Every value here is the node's default; see `linac_sim --help` and
+# msg_docs/topics.md. Doubles must be written with a decimal point: ROS 2
+# refuses an integer for a double parameter.
+linac_sim:
+  ros__parameters:
+    machine: "A"              # 'A', 'B', 'C' or a path to a machine YAML file
+    seed: 0                   # misalignment seed (and BPM noise stream)
+    misalignment_file: ""     # optional .npz/.json offsets [m]; overrides seed for the offsets
+    rate_hz: 50.0             # pulse rate [Hz]; 0.0 = as fast as tracking allows
+    bpm_resolution: -1.0      # [m] rms BPM noise; negative = the machine file's value (0.1 um)
+    latency_pulses: 0         # changes apply this many pulses after the next one
+    truth_profile_every: 0    # /clic/truth/emittance_profile every N pulses; 0 = never
+    log_dir: ""               # non-empty: record every topic to <log_dir>/linac_sim_<date>_<time>.mcap
+    max_pulses: 0             # stop after N pulses; 0 = until SIGINT

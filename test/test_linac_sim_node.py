@@ -1,0 +1,519 @@
+"""linac_sim as a separate process, seen through its topics (msg_docs/topics.md).
+
+One machine process serves the module: a short linac (machine A with
+final_energy 20 GeV, ~150 m, 79 BPMs, 44 correctors) at 100 Hz with
+latency_pulses = 3. The test node joins after the machine has started, so
+layout / configuration / readback arrive only through transient_local.
+
+Checked: late-joiner layout + config; BPM messages with monotonic pulse ids
+and state tags; a setpoint takes effect exactly latency_pulses after the
+next pulse (revision bump, readings change, readback echoes the values);
+named partial updates; condition changes tagged; bad inputs each rejected
+with a reason on /diagnostics while the state stays and the pulses go on;
+clean SIGINT shutdown.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+import ros_helpers
+
+rclpy = pytest.importorskip("rclpy")
+from rclpy.context import Context  # noqa: E402
+from rclpy.executors import SingleThreadedExecutor  # noqa: E402
+from rclpy.signals import SignalHandlerOptions  # noqa: E402
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus  # noqa: E402
+from sensor_msgs.msg import JointState  # noqa: E402
+from std_msgs.msg import Float64, Float64MultiArray, String  # noqa: E402
+
+from clic_vacc_nodes import conversions as cv  # noqa: E402
+
+RATE_HZ = 100.0
+LATENCY = 3
+SEED = 1
+PROFILE_EVERY = 10
+SHORT_FINAL_ENERGY = 20e9  # eV: ~150 m of machine A
+
+
+# --------------------------------------------------------------- helpers
+def write_short_machine(directory: Path, final_energy: float = SHORT_FINAL_ENERGY) -> Path:
+    """Machine A with a lower final energy (a short linac), as a YAML file."""
+    from clic_vacc.config import MACHINE_DIR
+
+    with open(os.path.join(MACHINE_DIR, "A.yaml"), encoding="utf-8") as fh:
+        doc = yaml.safe_load(fh)
+    doc["machine"] = "A-short"
+    doc["parameters"]["final_energy"]["value"] = float(final_energy)
+    path = Path(directory) / "machine_short.yaml"
+    path.write_text(yaml.safe_dump(doc, sort_keys=False))
+    return path
+
+
+def node_command(exe: str, params: dict, allow_module_fallback: bool = True,
+                 params_file: Path | None = None) -> list[str]:
+    """`ros2 run clic_vacc <exe> --ros-args [--params-file F] -p ...` resolved
+    like ros2 run (the colcon install); without an install,
+    `python -m clic_vacc_nodes.<exe>` if allowed, else pytest.skip with the reason."""
+    try:
+        cmd = [str(ros_helpers.ros2_run_path(exe))]
+    except ros_helpers.Ros2RunError as exc:
+        if not allow_module_fallback:
+            pytest.skip(f"cannot resolve `ros2 run clic_vacc {exe}`: {exc}")
+        cmd = [sys.executable, "-m", f"clic_vacc_nodes.{exe}"]
+    args = ["--ros-args"] + (["--params-file", str(params_file)] if params_file else [])
+    for k, v in params.items():
+        args += ["-p", f"{k}:={v}"]
+    return cmd + args
+
+
+class Listener:
+    """A test-side ROS node in its own context, spun in a background thread."""
+
+    def __init__(self, domain_id: int, name: str = "test_listener"):
+        self.context = Context()
+        rclpy.init(context=self.context, domain_id=domain_id,
+                   signal_handler_options=SignalHandlerOptions.NO)
+        self.node = rclpy.create_node(name, context=self.context)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        self.cond = threading.Condition()
+        self.msgs: dict[str, list] = defaultdict(list)
+        self._thread = threading.Thread(target=self._spin, daemon=True)
+        self._thread.start()
+
+    def _spin(self):
+        try:
+            self.executor.spin()
+        except Exception:  # noqa: BLE001 - context shut down at close()
+            pass
+
+    def subscribe(self, topic, msg_type, qos, keep: int = 5000):
+        def cb(msg, _topic=topic):
+            with self.cond:
+                lst = self.msgs[_topic]
+                lst.append(msg)
+                del lst[:-keep]
+                self.cond.notify_all()
+        self.node.create_subscription(msg_type, topic, cb, qos)
+
+    def publisher(self, topic, msg_type, qos):
+        return self.node.create_publisher(msg_type, topic, qos)
+
+    def wait_for(self, predicate, timeout: float, what: str):
+        deadline = time.monotonic() + timeout
+        with self.cond:
+            while True:
+                out = predicate()
+                if out:
+                    return out
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+                self.cond.wait(min(left, 0.1))
+
+    def wait_subscribers(self, pub, timeout: float = 10.0):
+        deadline = time.monotonic() + timeout
+        while pub.get_subscription_count() == 0:
+            assert time.monotonic() < deadline, f"no subscriber on {pub.topic_name}"
+            time.sleep(0.05)
+
+    def latest(self, topic):
+        with self.cond:
+            return self.msgs[topic][-1] if self.msgs[topic] else None
+
+    def snapshot(self, topic):
+        with self.cond:
+            return list(self.msgs[topic])
+
+    def close(self):
+        self.executor.shutdown(timeout_sec=1.0)
+        self.node.destroy_node()
+        rclpy.try_shutdown(context=self.context)
+        self._thread.join(timeout=2.0)
+
+
+def start_process(cmd, env, cwd, log_name):
+    log = open(Path(cwd) / log_name, "w")
+    proc = subprocess.Popen(cmd, env=env, cwd=cwd, stdout=log, stderr=subprocess.STDOUT)
+    proc.log_path = Path(cwd) / log_name  # type: ignore[attr-defined]
+    proc.log_file = log  # type: ignore[attr-defined]
+    return proc
+
+
+def stop_process(proc, timeout: float = 15.0) -> int:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5)
+    proc.log_file.close()
+    return proc.returncode
+
+
+def bpm_frames(listener, topic):
+    return [cv.decode_bpm(m) for m in listener.snapshot(topic)]
+
+
+# --------------------------------------------------------------- fixtures
+@pytest.fixture(scope="module")
+def machine_run(tmp_path_factory):
+    """A running linac_sim and a late-joining listener subscribed to everything."""
+    tmp = tmp_path_factory.mktemp("linac_sim_node")
+    machine_yaml = write_short_machine(tmp)
+    with ros_helpers.DomainLease() as domain_id:
+        env = ros_helpers.base_env()
+        env["ROS_DOMAIN_ID"] = str(domain_id)
+        env["ROS_LOG_DIR"] = str(tmp / "ros_log")
+        cmd = node_command("linac_sim", dict(machine=str(machine_yaml), seed=SEED, rate_hz=RATE_HZ,
+                                             latency_pulses=LATENCY, truth_profile_every=PROFILE_EVERY))
+        proc = start_process(cmd, env, tmp, "linac_sim.log")
+        listener = None
+        try:
+            # Join late: layout, configuration and readback must come through
+            # transient_local. Wait until the machine is pulsing first.
+            probe = Listener(domain_id, "probe")
+            probe.subscribe(cv.TOPIC_BPM_X, Float64MultiArray, cv.STREAM_SUB_QOS)
+            try:
+                probe.wait_for(lambda: probe.latest(cv.TOPIC_BPM_X), 120, "the first BPM pulse")
+            finally:
+                probe.close()
+            time.sleep(0.5)
+            listener = Listener(domain_id)
+            for topic, typ, qos in [
+                (cv.TOPIC_LAYOUT, String, cv.LATCHED_QOS), (cv.TOPIC_MACHINE_CONFIG, String, cv.LATCHED_QOS),
+                (cv.TOPIC_READBACK, Float64MultiArray, cv.LATCHED_QOS),
+                (cv.TOPIC_BPM_X, Float64MultiArray, cv.STREAM_SUB_QOS),
+                (cv.TOPIC_BPM_Y, Float64MultiArray, cv.STREAM_SUB_QOS),
+                (cv.TOPIC_TRUTH_EMITTANCE, Float64MultiArray, cv.STREAM_SUB_QOS),
+                (cv.TOPIC_TRUTH_PROFILE, Float64MultiArray, cv.STREAM_SUB_QOS),
+                (cv.TOPIC_DIAGNOSTICS, DiagnosticArray, cv.DIAGNOSTICS_QOS),
+            ]:
+                listener.subscribe(topic, typ, qos)
+            listener.pubs = {  # type: ignore[attr-defined]
+                "x": listener.publisher(cv.TOPIC_SETPOINT_X, Float64MultiArray, cv.COMMAND_QOS),
+                "y": listener.publisher(cv.TOPIC_SETPOINT_Y, Float64MultiArray, cv.COMMAND_QOS),
+                "named": listener.publisher(cv.TOPIC_SETPOINT_NAMED, JointState, cv.COMMAND_QOS),
+                "population": listener.publisher(cv.TOPIC_POPULATION, Float64, cv.COMMAND_QOS),
+                "delta": listener.publisher(cv.TOPIC_ENERGY_OFFSET, Float64, cv.COMMAND_QOS),
+                "quad": listener.publisher(cv.TOPIC_QUAD_SCALING, Float64MultiArray, cv.COMMAND_QOS),
+            }
+            for pub in listener.pubs.values():
+                listener.wait_subscribers(pub)
+            listener.wait_for(lambda: len(listener.snapshot(cv.TOPIC_BPM_Y)) > 5, 30, "BPM pulses")
+            # /diagnostics is volatile: make sure it is matched (1 Hz status) before any test
+            listener.wait_for(lambda: listener.snapshot(cv.TOPIC_DIAGNOSTICS), 30, "the machine's status")
+            yield dict(listener=listener, proc=proc, machine_yaml=machine_yaml, tmp=tmp, domain_id=domain_id)
+        finally:
+            if listener is not None:
+                listener.close()
+            rc = stop_process(proc)
+            log = proc.log_path.read_text()
+            assert rc == 0, f"linac_sim exit {rc}\n{log[-3000:]}"
+            assert "Traceback" not in log, log[-3000:]
+
+
+@pytest.fixture(scope="module")
+def layout(machine_run):
+    lis = machine_run["listener"]
+    msg = lis.wait_for(lambda: lis.latest(cv.TOPIC_LAYOUT), 10, "/clic/layout (transient_local)")
+    return json.loads(msg.data)
+
+
+def _readback(lis):
+    return cv.decode_readback(lis.wait_for(lambda: lis.latest(cv.TOPIC_READBACK), 10, "readback"))
+
+
+def _wait_readback_rev(lis, rev, timeout=10.0):
+    return lis.wait_for(lambda: (lambda r: r if r[0] >= rev else None)(
+        cv.decode_readback(lis.latest(cv.TOPIC_READBACK))), timeout, f"readback revision {rev}")
+
+
+def _last_frame(lis, topic=cv.TOPIC_BPM_Y):
+    return cv.decode_bpm(lis.wait_for(lambda: lis.latest(topic), 10, topic))
+
+
+def _wait_pulses(lis, n, topic=cv.TOPIC_BPM_Y):
+    start = _last_frame(lis, topic).pulse_id
+    lis.wait_for(lambda: cv.decode_bpm(lis.latest(topic)).pulse_id >= start + n, 10 + n / RATE_HZ * 3,
+                 f"{n} more pulses")
+
+
+# ------------------------------------------------------------------ tests
+def test_help_exits_zero_without_ros(tmp_path):
+    env = ros_helpers.base_env()
+    env["ROS_DOMAIN_ID"] = "0"  # never joins: --help must not start ROS
+    proc = subprocess.run([sys.executable, "-m", "clic_vacc_nodes.linac_sim", "--help"], env=env,
+                          cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert "usage" in proc.stdout.lower()
+    for name in ("machine", "seed", "latency_pulses", "rate_hz", "log_dir", "max_pulses"):
+        assert name in proc.stdout
+
+
+def test_late_joiner_gets_layout_and_config(machine_run, layout):
+    from clic_vacc.config import parse_machine_document
+    from clic_vacc.interface import DesignModel
+    from clic_vacc.machine import Machine
+
+    lis = machine_run["listener"]
+    ref = Machine(str(machine_run["machine_yaml"]), seed=None)
+    assert layout["bpm_names"] == ref.bpm_names()
+    assert layout["corrector_names"] == ref.corrector_names()
+    np.testing.assert_allclose(layout["bpm_s"], ref.lattice.bpm_s)
+    np.testing.assert_allclose(layout["corrector_energy"], ref.lattice.quad_energy)
+    assert set(layout["corrector_chain"]) == {"F", "D"}
+    assert layout["latency_pulses"] == LATENCY
+    assert layout["corrector_limit"] == ref.cfg.corrector_limit
+    assert layout["nominal_bunch_population"] == ref.cfg.bunch_population
+    assert layout["bpm_resolution"] == ref.cfg.bpm_resolution
+    assert layout["state_fields"] == list(cv.STATE_FIELDS)
+
+    text = lis.wait_for(lambda: lis.latest(cv.TOPIC_MACHINE_CONFIG), 10, "/clic/machine_config").data
+    doc = yaml.safe_load(text)
+    assert set(doc) <= {"machine", "description", "parameters"}
+    assert not any("misalign" in k or k == "seed" for k in doc["parameters"])
+    model = DesignModel(parse_machine_document(doc))
+    assert model.lattice.n_bpms == len(layout["bpm_names"])
+    np.testing.assert_allclose(model.lattice.quad_s, layout["corrector_s"])
+
+
+def test_bpm_stream_ids_and_state_tags(machine_run, layout):
+    lis = machine_run["listener"]
+    n = len(layout["bpm_names"])
+    _wait_pulses(lis, 20)
+    for topic in (cv.TOPIC_BPM_X, cv.TOPIC_BPM_Y):
+        msgs = lis.snapshot(topic)[-40:]
+        assert msgs[-1].layout.dim[0].label == "state+bpm"
+        assert msgs[-1].layout.dim[0].size == cv.N_STATE + n
+        frames = [cv.decode_bpm(m, n) for m in msgs]
+        ids = [f.pulse_id for f in frames]
+        assert all(b > a for a, b in zip(ids, ids[1:])), ids
+        stamps = [f.stamp_ns for f in frames]
+        assert all(b >= a for a, b in zip(stamps, stamps[1:]))
+        # the rate is what was asked for (loosely: a loaded CI box)
+        dt = (stamps[-1] - stamps[0]) * 1e-9 / (ids[-1] - ids[0])
+        assert 0.5 / RATE_HZ < dt < 3.0 / RATE_HZ, dt
+        for f in frames:
+            assert f.readings.shape == (n,)
+            assert np.all(np.isfinite(f.readings))
+            assert abs(f.readings).max() < 1e-3
+    # x and y of the same pulse carry the same id, stamp and state
+    xs = {f.pulse_id: f for f in bpm_frames(lis, cv.TOPIC_BPM_X)}
+    common = [f for f in bpm_frames(lis, cv.TOPIC_BPM_Y) if f.pulse_id in xs]
+    assert len(common) > 10
+    for f in common:
+        assert xs[f.pulse_id].state == f.state and xs[f.pulse_id].stamp_ns == f.stamp_ns
+
+
+def test_truth_topics(machine_run, layout):
+    lis = machine_run["listener"]
+    n = len(layout["bpm_names"])
+    _wait_pulses(lis, 2 * PROFILE_EVERY + 2)
+    em = [cv.from_float_array(m.data) for m in lis.snapshot(cv.TOPIC_TRUTH_EMITTANCE)[-20:]]
+    assert all(e.size == 3 and e[1] > 0 and e[2] > 0 for e in em)
+    ids = [int(e[0]) for e in em]
+    assert all(b > a for a, b in zip(ids, ids[1:]))
+    prof = [cv.from_float_array(m.data) for m in lis.snapshot(cv.TOPIC_TRUTH_PROFILE)]
+    assert prof, "no emittance profile"
+    assert all(p.size == 1 + 2 * n and int(p[0]) % PROFILE_EVERY == 0 for p in prof)
+    # the profile's last BPM is the final emittance of that pulse (eps_y first, then eps_x)
+    by_id = {int(e[0]): e for e in (cv.from_float_array(m.data) for m in lis.snapshot(cv.TOPIC_TRUTH_EMITTANCE))}
+    p = next(p for p in reversed(prof) if int(p[0]) in by_id)
+    e = by_id[int(p[0])]
+    assert p[n] == pytest.approx(e[2], rel=0.05) and p[2 * n] == pytest.approx(e[1], rel=0.05)
+
+
+def _accepted(lis, topic, after_count):
+    """The 'accepted' diagnostics for `topic` beyond the first after_count."""
+    out = []
+    for arr in lis.snapshot(cv.TOPIC_DIAGNOSTICS):
+        for st in arr.status:
+            kv = {v.key: v.value for v in st.values}
+            if st.level == DiagnosticStatus.OK and st.name == "linac_sim/input" and kv.get("topic") == topic:
+                out.append(kv)
+    return out[after_count:]
+
+
+def test_setpoint_takes_effect_after_latency(machine_run, layout):
+    lis = machine_run["listener"]
+    m = len(layout["corrector_names"])
+    rev0, at0, x0, y0 = _readback(lis)
+    n_acc = len(_accepted(lis, cv.TOPIC_SETPOINT_Y, 0))
+    y = y0.copy()
+    y[2] += 2e-6  # rad: a few tens of um downstream, far above the 0.1 um noise
+    y[5] -= 1e-6
+    lis.pubs["y"].publish(cv.float_multi_array(y, "corrector"))
+    rev, at, xr, yr = _wait_readback_rev(lis, rev0 + 1)
+    assert rev == rev0 + 1
+    np.testing.assert_array_equal(yr, y)  # echoed exactly
+    np.testing.assert_array_equal(xr, x0)
+    acc = lis.wait_for(lambda: _accepted(lis, cv.TOPIC_SETPOINT_Y, n_acc), 5, "accepted diagnostic")[0]
+    received_after, effective = int(acc["received_after_pulse"]), int(acc["effective_pulse"])
+    assert effective == received_after + 1 + LATENCY
+    assert at == effective
+    _wait_pulses(lis, 3)
+    frames = {f.pulse_id: f for f in bpm_frames(lis, cv.TOPIC_BPM_Y)}
+    # pulses up to effective-1 under the old revision, from effective on the new one
+    before = [f for p, f in frames.items() if received_after < p < effective]
+    after = [f for p, f in frames.items() if p >= effective]
+    assert before and after
+    assert all(f.state.corrector_revision == rev0 for f in before)
+    assert all(f.state.corrector_revision == rev for f in after)
+    assert len(before) <= LATENCY
+    old = frames[max(p for p in frames if p < effective)].readings
+    new = frames[effective].readings
+    assert np.sqrt(np.mean((new - old) ** 2)) > 1e-6  # [m], vs 0.1 um noise
+    # restore
+    lis.pubs["y"].publish(cv.float_multi_array(y0, "corrector"))
+    _wait_readback_rev(lis, rev + 1)
+
+
+def test_named_partial_setpoint(machine_run, layout):
+    lis = machine_run["listener"]
+    names = layout["corrector_names"]
+    rev0, _, x0, y0 = _readback(lis)
+    msg = JointState()
+    msg.name = [f"{names[3]}/y", f"{names[7]}/x"]
+    msg.position = [1.5e-6, -2.5e-6]
+    lis.pubs["named"].publish(msg)
+    rev, _, xr, yr = _wait_readback_rev(lis, rev0 + 1)
+    ex, ey = x0.copy(), y0.copy()
+    ey[3], ex[7] = 1.5e-6, -2.5e-6
+    np.testing.assert_array_equal(xr, ex)
+    np.testing.assert_array_equal(yr, ey)
+    lis.pubs["x"].publish(cv.float_multi_array(x0, "corrector"))
+    lis.pubs["y"].publish(cv.float_multi_array(y0, "corrector"))
+    lis.wait_for(lambda: (lambda r: np.array_equal(r[2], x0) and np.array_equal(r[3], y0))(
+        cv.decode_readback(lis.latest(cv.TOPIC_READBACK))), 10, "restored kicks")
+
+
+def test_condition_changes_are_tagged(machine_run, layout):
+    lis = machine_run["listener"]
+    nominal = layout["nominal_bunch_population"]
+    lis.pubs["population"].publish(Float64(data=0.1 * nominal))
+    lis.pubs["delta"].publish(Float64(data=-0.01))
+    lis.pubs["quad"].publish(cv.float_multi_array([1.01, 0.99]))
+
+    def tagged():
+        f = _last_frame(lis)
+        s = f.state
+        return f if (s.bunch_population, s.energy_offset, s.quad_scale_f, s.quad_scale_d) == \
+            (0.1 * nominal, -0.01, 1.01, 0.99) else None
+
+    f = lis.wait_for(tagged, 10, "BPM tags with the new condition")
+    assert f.state.corrector_revision == _readback(lis)[0]  # condition changes do not bump it
+    lis.pubs["population"].publish(Float64(data=nominal))
+    lis.pubs["delta"].publish(Float64(data=0.0))
+    lis.pubs["quad"].publish(cv.float_multi_array([1.0, 1.0]))
+    lis.wait_for(lambda: (lambda s: (s.bunch_population, s.energy_offset, s.quad_scale_f, s.quad_scale_d) ==
+                          (nominal, 0.0, 1.0, 1.0))(_last_frame(lis).state), 10, "nominal tags again")
+
+
+def _bad_inputs(layout):
+    m = len(layout["corrector_names"])
+    lim = layout["corrector_limit"]
+    nominal = layout["nominal_bunch_population"]
+    nan_arr = np.zeros(m)
+    nan_arr[4] = math.nan
+    inf_arr = np.zeros(m)
+    inf_arr[0] = math.inf
+    over = np.zeros(m)
+    over[1] = 1.5 * lim
+
+    def named(names, pos):
+        js = JointState()
+        js.name, js.position = names, pos
+        return js
+
+    c0 = layout["corrector_names"][0]
+    return [
+        ("NaN kick", "y", cv.float_multi_array(nan_arr), cv.TOPIC_SETPOINT_Y, "nan"),
+        ("inf kick", "x", cv.float_multi_array(inf_arr), cv.TOPIC_SETPOINT_X, "inf"),
+        ("wrong length", "y", cv.float_multi_array(np.zeros(m - 1)), cv.TOPIC_SETPOINT_Y, "expected"),
+        ("beyond limit", "x", cv.float_multi_array(over), cv.TOPIC_SETPOINT_X, "limit"),
+        ("negative charge", "population", Float64(data=-nominal), cv.TOPIC_POPULATION, "> 0"),
+        ("NaN charge", "population", Float64(data=math.nan), cv.TOPIC_POPULATION, "nan"),
+        ("charge beyond limit", "population", Float64(data=5 * nominal), cv.TOPIC_POPULATION, "limit"),
+        ("energy offset too big", "delta", Float64(data=0.5), cv.TOPIC_ENERGY_OFFSET, "0.1"),
+        ("quad scaling length", "quad", cv.float_multi_array([1.0]), cv.TOPIC_QUAD_SCALING, "expected 2"),
+        ("quad scaling NaN", "quad", cv.float_multi_array([1.0, math.nan]), cv.TOPIC_QUAD_SCALING, "nan"),
+        ("unknown name", "named", named(["QX9999/y"], [1e-6]), cv.TOPIC_SETPOINT_NAMED, "unknown"),
+        ("bad plane", "named", named([f"{c0}/z"], [1e-6]), cv.TOPIC_SETPOINT_NAMED, "unknown"),
+        ("named beyond limit", "named", named([f"{c0}/y"], [2 * lim]), cv.TOPIC_SETPOINT_NAMED, "limit"),
+        ("named NaN", "named", named([f"{c0}/x"], [math.nan]), cv.TOPIC_SETPOINT_NAMED, "nan"),
+        ("names/positions mismatch", "named", named([f"{c0}/x", f"{c0}/y"], [1e-6]),
+         cv.TOPIC_SETPOINT_NAMED, "positions"),
+    ]
+
+
+def _errors(lis):
+    out = []
+    for arr in lis.snapshot(cv.TOPIC_DIAGNOSTICS):
+        for st in arr.status:
+            if st.level == DiagnosticStatus.ERROR and st.name == "linac_sim/input":
+                out.append((st.message, {v.key: v.value for v in st.values}))
+    return out
+
+
+def test_bad_inputs_rejected_state_kept(machine_run, layout):
+    lis = machine_run["listener"]
+    rev0, _, x0, y0 = _readback(lis)
+    state0 = _last_frame(lis).state
+    for label, pub, msg, topic, reason_part in _bad_inputs(layout):
+        n0 = len(_errors(lis))
+        lis.pubs[pub].publish(msg)
+        new = lis.wait_for(lambda: _errors(lis)[n0:], 10, f"a rejection of {label}")
+        message, kv = new[0]
+        assert kv["topic"] == topic, (label, message, kv)
+        assert reason_part in message.lower(), (label, message)
+        assert "value" in kv
+    # nothing was applied, the machine kept its state and keeps pulsing
+    _wait_pulses(lis, LATENCY + 3)
+    rev, _, x, y = _readback(lis)
+    assert rev == rev0
+    np.testing.assert_array_equal(x, x0)
+    np.testing.assert_array_equal(y, y0)
+    assert _last_frame(lis).state == state0
+    assert machine_run["proc"].poll() is None
+
+
+def test_sigint_and_max_pulses_stop_cleanly(machine_run, tmp_path, repo_root):
+    """A second machine on its own domain, from config/linac_sim.yaml:
+    max_pulses ends it with status 0; another one is stopped by SIGINT with
+    status 0 and no traceback."""
+    with ros_helpers.DomainLease() as domain_id:
+        env = ros_helpers.base_env()
+        env["ROS_DOMAIN_ID"] = str(domain_id)
+        env["ROS_LOG_DIR"] = str(tmp_path / "ros_log")
+        y = str(machine_run["machine_yaml"])
+        done = subprocess.run(node_command("linac_sim", dict(machine=y, rate_hz=0.0, max_pulses=50),
+                                           params_file=repo_root / "config" / "linac_sim.yaml"),
+                              env=env, cwd=tmp_path, capture_output=True, text=True, timeout=180)
+        assert done.returncode == 0, done.stdout + done.stderr
+        assert "stopped after 50 pulses" in done.stdout
+        proc = start_process(node_command("linac_sim", dict(machine=y, rate_hz=20.0)), env, tmp_path, "sig.log")
+        deadline = time.monotonic() + 120
+        while "machine A-short" not in proc.log_path.read_text():
+            assert proc.poll() is None and time.monotonic() < deadline, proc.log_path.read_text()
+            time.sleep(0.2)
+        time.sleep(0.5)
+        rc = stop_process(proc)
+        log = proc.log_path.read_text()
+        assert rc == 0, log
+        assert "Traceback" not in log and "terminate called" not in log, log
+        assert "stopped after" in log
