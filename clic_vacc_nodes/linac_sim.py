@@ -67,7 +67,7 @@ PARAMETERS: dict[str, tuple[Any, str, tuple | None]] = {
                              "configuration's value", (-1.0, 1.0e-3)),
     "latency_pulses": (0, "setpoints and condition changes take effect this many pulses after the next one "
                           "(0 = at the next pulse)", (0, 1000)),
-    "truth_profile_every": (0, "publish /clic/truth/emittance_profile every N pulses (full tracking); 0 = never",
+    "truth_profile_every": (0, "publish /clic/truth/emittance_profile at pulse 1 and every N pulses (full tracking); 0 = never",
                             (0, 1000000)),
     "log_dir": ("", "if non-empty, record every topic of the run to one MCAP file in this directory", None),
     "max_pulses": (0, "stop after this many pulses (0 = run until SIGINT)", (0, 2 ** 31 - 1)),
@@ -354,7 +354,8 @@ class LinacSim(Node):
             self._frozen = pid
         if due:
             self._apply(due, pid)
-        profile = self.profile_every > 0 and pid % self.profile_every == 0
+        # the first pulse too, so a log always has the profile before any change
+        profile = self.profile_every > 0 and (pid == 1 or pid % self.profile_every == 0)
         p = self.machine.pulse(profile=profile)
         if p.pulse_id != pid:
             raise RuntimeError(f"pulse id mismatch: machine {p.pulse_id}, node {pid}")

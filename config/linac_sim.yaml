@@ -12,6 +12,6 @@ linac_sim:
     rate_hz: 50.0             # pulse rate [Hz]; 0.0 = as fast as tracking allows
     bpm_resolution: -1.0      # [m] rms BPM noise; negative = the machine file's value (0.1 um)
     latency_pulses: 0         # changes apply this many pulses after the next one
-    truth_profile_every: 0    # /clic/truth/emittance_profile every N pulses; 0 = never
+    truth_profile_every: 0    # /clic/truth/emittance_profile at pulse 1 and every N pulses; 0 = never
     log_dir: ""               # non-empty: record every topic to <log_dir>/linac_sim_<date>_<time>.mcap
     max_pulses: 0             # stop after N pulses; 0 = until SIGINT

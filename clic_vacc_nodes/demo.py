@@ -1,0 +1,99 @@
+"""The main job: linac_sim + dw_corrector on machine A, logged to MCAP, then plots.
+
+    python -m clic_vacc_nodes.demo [--out out/demo] [--machine A] [--seed 1] [--method DW]
+
+Starts both nodes as separate processes resolved exactly like
+`ros2 run clic_vacc <exe>` (ament index package prefix + lib/clic_vacc/<exe>),
+on a private ROS domain with localhost-only discovery, waits for the
+correction to finish, stops the machine (which closes its MCAP log), and
+turns the log into plots with `clic_vacc report`.
+"""
+from __future__ import annotations
+
+import argparse
+import glob
+import json
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+
+
+def executable(name: str) -> str:
+    from ament_index_python.packages import get_package_prefix
+
+    path = os.path.join(get_package_prefix("clic_vacc"), "lib", "clic_vacc", name)
+    if not (os.path.isfile(path) and os.access(path, os.X_OK)):
+        raise SystemExit(f"{path} is not an executable: run `make build` first")
+    return path
+
+
+def ros_args(params: dict) -> list[str]:
+    out = ["--ros-args"]
+    for k, v in params.items():
+        out += ["-p", f"{k}:={v}"]
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", default="out/demo")
+    ap.add_argument("--machine", default="A")
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--method", default="DW")
+    ap.add_argument("--timeout", type=float, default=3600.0, help="give up after this many seconds")
+    args = ap.parse_args(argv)
+    out = os.path.abspath(args.out)
+    os.makedirs(out, exist_ok=True)
+    env = dict(os.environ)
+    env.setdefault("ROS_DOMAIN_ID", str(random.randint(20, 99)))
+    env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    env.pop("ROS_LOCALHOST_ONLY", None)
+    for f in glob.glob(os.path.join(out, "*.mcap")):
+        os.remove(f)  # one log per demo run
+    sim_cmd = [executable("linac_sim")] + ros_args(dict(machine=args.machine, seed=args.seed, rate_hz=0.0,
+                                                         latency_pulses=1, truth_profile_every=500,
+                                                         log_dir=out))
+    dw_cmd = [executable("dw_corrector")] + ros_args(dict(method=args.method, response="measured",
+                                                          timeout_s=60.0))
+    print(f"ROS_DOMAIN_ID={env['ROS_DOMAIN_ID']}\n$ {' '.join(sim_cmd)}\n$ {' '.join(dw_cmd)}", flush=True)
+    t0 = time.monotonic()
+    with open(os.path.join(out, "linac_sim.log"), "w") as sim_log, \
+            open(os.path.join(out, "dw_corrector.log"), "w") as dw_log:
+        sim = subprocess.Popen(sim_cmd, env=env, stdout=sim_log, stderr=subprocess.STDOUT)
+        try:
+            dw = subprocess.Popen(dw_cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+            for line in dw.stdout:  # show the corrector's progress live, keep a copy
+                dw_log.write(line)
+                if "window" in line or "summary" in line or "error" in line.lower():
+                    print("  " + line.rstrip()[-160:], flush=True)
+                if time.monotonic() - t0 > args.timeout:
+                    dw.send_signal(signal.SIGINT)
+            rc = dw.wait()
+        finally:
+            sim.send_signal(signal.SIGINT)  # closes the MCAP log cleanly
+            try:
+                sim.wait(60)
+            except subprocess.TimeoutExpired:
+                sim.kill()
+    logs = sorted(glob.glob(os.path.join(out, "*.mcap")))
+    print(f"dw_corrector exit {rc}; linac_sim exit {sim.returncode}; wall {time.monotonic() - t0:.0f} s")
+    if not logs:
+        print("no MCAP log written", file=sys.stderr)
+        return 1
+    from clic_vacc.report import make_report
+
+    files = make_report(logs[-1], os.path.join(out, "report"))
+    numbers = json.load(open(files[-1]))
+    print(f"MCAP log: {logs[-1]}")
+    print(f"final gamma*eps_y (truth, nominal pulses): before {numbers['emittance_y_first']:.3e} -> "
+          f"after {numbers['emittance_y_last']:.3e} m rad; x {numbers['emittance_x_first']:.3e} -> "
+          f"{numbers['emittance_x_last']:.3e}; {numbers['windows']} window iterations, {numbers['pulses']} pulses")
+    print("plots: " + ", ".join(files))
+    return 0 if rc == 0 else rc
+
+
+if __name__ == "__main__":
+    sys.exit(main())
