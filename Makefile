@@ -47,7 +47,7 @@ RUN_ENV := env -u ROS_LOCALHOST_ONLY \
 	MPLBACKEND=Agg \
 	PATH=$(VENV)/bin:$(PATH)
 
-.PHONY: all venv build test demo bench clean env
+.PHONY: all venv build test demo track bench clean env
 
 all: test
 
@@ -96,8 +96,14 @@ test: build
 	if [ $$rc -eq 5 ]; then echo "error: pytest collected no tests" >&2; exit 1; fi; \
 	exit $$rc
 
+# The main job: linac_sim + dw_corrector (full DW on machine A from measured
+# responses) as separate ROS processes, every topic logged to MCAP, then plots.
 demo: build
-	$(RUN_ENV) $(PY) -m clic_vacc demo --out out/demo
+	$(RUN_ENV) $(PY) -m clic_vacc_nodes.demo --out out/demo
+
+# Offline: track one pulse of the misaligned machine A, print and plot the emittance.
+track: build
+	$(RUN_ENV) $(PY) -m clic_vacc track --out out/track
 
 bench: build
 	@set -e; n=0; for f in bench/*.py; do \
