@@ -85,7 +85,7 @@ def make_report(path: str, out_dir: str) -> list[str]:
     ax.set_ylabel("BPM reading y [um]")
     ax.set_title("vertical trajectory at the nominal condition")
     ax.legend()
-    files.append(_save(fig, out_dir, "trajectory.png"))
+    files.append(save_figure(fig, out_dir, "trajectory.png"))
 
     if run["profiles"]:
         fig, ax = plt.subplots(figsize=(9, 4.5))
@@ -95,7 +95,7 @@ def make_report(path: str, out_dir: str) -> list[str]:
         ax.set_xlabel("s [m]")
         ax.set_ylabel(r"$\gamma\epsilon_y$ [m rad] (truth)")
         ax.legend()
-        files.append(_save(fig, out_dir, "emittance_vs_s.png"))
+        files.append(save_figure(fig, out_dir, "emittance_vs_s.png"))
 
     truth = run["truth"]
     nom = np.array([bool(run["is_nominal"].get(int(p))) for p in truth[:, 0]]) if truth.size else np.zeros(0, bool)
@@ -110,7 +110,7 @@ def make_report(path: str, out_dir: str) -> list[str]:
     ax.set_ylabel(r"final $\gamma\epsilon_y$ [m rad] (truth)")
     ax.set_title(f"{len(run['progress'])} window iterations")
     ax.legend()
-    files.append(_save(fig, out_dir, "emittance_vs_iteration.png"))
+    files.append(save_figure(fig, out_dir, "emittance_vs_iteration.png"))
 
     if run["readback"] is not None:
         rb = run["readback"]
@@ -122,7 +122,7 @@ def make_report(path: str, out_dir: str) -> list[str]:
         ax.set_ylabel("corrector kick [urad]")
         ax.set_title(f"applied kicks, revision {int(rb[0])}")
         ax.legend()
-        files.append(_save(fig, out_dir, "correctors.png"))
+        files.append(save_figure(fig, out_dir, "correctors.png"))
 
     numbers = dict(log=os.path.abspath(path), truncated=run["error"], windows=len(run["progress"]),
                    summary=run["summary"],
@@ -138,7 +138,8 @@ def make_report(path: str, out_dir: str) -> list[str]:
     return files
 
 
-def _save(fig, out_dir, name):
+def save_figure(fig, out_dir, name):
+    """Save a matplotlib figure as out_dir/name (PNG) and close it; returns the path."""
     import matplotlib.pyplot as plt
 
     path = os.path.join(out_dir, name)

@@ -169,6 +169,8 @@ def _execute(todo, path, workers, scheduler, progress_bar):
         futures = client.map(run_task, [dataclasses.asdict(t) for t in todo], pure=False)
         bar = tqdm(total=len(todo), desc="study", disable=not progress_bar)
         with open(path, "a", encoding="utf-8") as fh:
+            if fh.tell() > 0 and not _ends_with_newline(path):
+                fh.write("\n")  # an interrupted write left half a line: keep new lines whole
             for fut in as_completed(futures):
                 res = fut.result()
                 fh.write(json.dumps(res) + "\n")
@@ -179,6 +181,12 @@ def _execute(todo, path, workers, scheduler, progress_bar):
         client.close()
         if cluster is not None:
             cluster.close()
+
+
+def _ends_with_newline(path: str) -> bool:
+    with open(path, "rb") as fh:
+        fh.seek(-1, os.SEEK_END)
+        return fh.read(1) == b"\n"
 
 
 def summarize(results: list[dict]) -> list[dict]:
@@ -231,6 +239,8 @@ def plot_study(results: list[dict], out_dir: str) -> list[str]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from .report import save_figure as _save
+
     files = []
     by = {}
     for r in results:
@@ -275,12 +285,3 @@ def plot_study(results: list[dict], out_dir: str) -> list[str]:
         ax.legend(fontsize=8)
         files.append(_save(fig, out_dir, f"emittance_vs_iteration_{tag}.png"))
     return files
-
-
-def _save(fig, out_dir, name):
-    path = os.path.join(out_dir, name)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    import matplotlib.pyplot as plt
-    plt.close(fig)
-    return path
