@@ -95,6 +95,8 @@ def correlated_energy_spread(energy: np.ndarray, weight: np.ndarray, n_energies:
     e = energy.reshape(-1, n_energies)
     w = weight.reshape(-1, n_energies)
     ws = w.sum(axis=1)
+    if ws.sum() <= 0:
+        return float("nan")  # everything lost
     mean_slice = (e * w).sum(axis=1) / np.where(ws > 0, ws, 1.0)
     mean = (mean_slice * ws).sum() / ws.sum()
     return float(np.sqrt(((mean_slice - mean) ** 2 * ws).sum() / ws.sum()) / mean)
