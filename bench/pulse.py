@@ -33,6 +33,21 @@ def median_ms(fn, n):
     return statistics.median(times)
 
 
+def compile_time() -> float:
+    """Import + build + first pulse in a fresh process with an empty numba cache (full compile)."""
+    import subprocess
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as cache:
+        env = dict(os.environ, NUMBA_CACHE_DIR=cache)
+        code = ("import time; t = time.perf_counter(); from clic_vacc.machine import Machine; "
+                "Machine('A', seed=1).pulse(force_tracking=True); print(time.perf_counter() - t)")
+        root = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
+        env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "")
+        out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+        return float(out.stdout.strip().splitlines()[-1])
+
+
 def main():
     cfg = load_machine_config("A")
     machine = Machine(cfg, seed=1)
@@ -42,6 +57,7 @@ def main():
           f"{machine.n_correctors} quadrupoles, {machine.n_bpms} BPMs")
     print(f"slices x energies: {cfg.n_slices} x {cfg.n_energies} = {cfg.n_slices * cfg.n_energies} macroparticles")
     print(f"cold start (import + build + first pulse, numba cache): {cold:.2f} s")
+    print(f"cold start with an empty numba cache (compile): {compile_time():.2f} s")
 
     tracked = median_ms(lambda: machine.pulse(force_tracking=True), 21)
     print(f"tracked pulse median: {tracked:.2f} ms")
@@ -50,7 +66,9 @@ def main():
         m.pulse(force_tracking=True)
         print(f"  scaling: {n_slices:3d} slices x {cfg.n_energies}: {median_ms(lambda: m.pulse(force_tracking=True), 7):.2f} ms")
 
-    # linear pulses: an aligned-enough machine (zero misalignment of structures gives transmission)
+    # linear pulses: the aligned machine with small kick changes every pulse (the cost of
+    # base + R theta does not depend on the values; large kicks would leave the 0.1 mm guard
+    # because of beam break-up and be tracked)
     aligned = Machine(cfg, seed=None)
     t = time.perf_counter()
     aligned.pulse()
@@ -59,7 +77,8 @@ def main():
     rng = np.random.default_rng(0)
 
     def kick_and_pulse():
-        aligned.set_corrector_kicks(y=rng.normal(0, 1e-7, aligned.n_correctors))
+        aligned.set_corrector_kicks(x=rng.normal(0, 1e-10, aligned.n_correctors),
+                                    y=rng.normal(0, 1e-10, aligned.n_correctors))
         p = aligned.pulse()
         assert not p.tracked
 

@@ -155,6 +155,7 @@ class Machine:
             [ns if noise_seed is None else int(noise_seed), 0xB9B])))
         self._settings = _Settings(np.zeros(lat.n_quads), np.zeros(lat.n_quads), self.cfg.bunch_population)
         self._cache: OrderedDict[Condition, _LinearModel] = OrderedDict()
+        self._sigma_cache: dict[Condition, tuple[np.ndarray, np.ndarray]] = {}
         self._pulse_id = 0
         self._mslice = self.bunch.macro_slice().astype(np.int64)
         self._mweight = self.bunch.macro_weight()
@@ -311,7 +312,8 @@ class Machine:
         return sig[0], sig[1]
 
     def _track(self, c: Condition, cx, cy, misalignment: Misalignment, want_profile=False,
-               want_snap=False, upto_bpm: int | None = None, aperture: float | None = None):
+               want_snap=False, upto_bpm: int | None = None, aperture: float | None = None,
+               track_sigma: bool = True):
         lat = self.lattice
         rf, loss, factor, e0, wake, strength = self._longitudinal(c)
         n = e0.size
@@ -336,7 +338,7 @@ class Machine:
                       m.bpm_dx, m.bpm_dy, self.cfg.iris_radius if aperture is None else aperture,
                       self._mslice, self.bunch.n_slices,
                       energy, x, xp, y, yp, sigx, sigy, weight,
-                      0, upto_bpm is None or want_profile, want_profile,
+                      0, track_sigma or want_profile, want_profile,
                       out["bx"], out["by"], out["bt"], out["ex"], out["ey"], snap, want_snap)
         final = dict(energy=energy, x=x, xp=xp, y=y, yp=yp, sigx=sigx, sigy=sigy, weight=weight)
         return out, final, snap
@@ -366,6 +368,18 @@ class Machine:
         while len(self._cache) > MAX_CACHED_CONDITIONS:
             self._cache.popitem(last=False)
         return model
+
+    def _final_sigma(self, c: Condition):
+        """Final beam matrices of every macroparticle for condition c (cached)."""
+        if c in self._cache:
+            return self._cache[c].final_sigx, self._cache[c].final_sigy
+        if c not in self._sigma_cache:
+            zero = np.zeros(self.lattice.n_quads)
+            _, fin, _ = self._track(c, zero, zero, self.misalignment, aperture=1e300)
+            self._sigma_cache[c] = (fin["sigx"], fin["sigy"])
+            while len(self._sigma_cache) > 4 * MAX_CACHED_CONDITIONS:
+                self._sigma_cache.pop(next(iter(self._sigma_cache)))
+        return self._sigma_cache[c]
 
     def _final_emittance(self, weight, energy, ux, uy, sigx, sigy):
         ex = kernels.projected_emittance(weight, energy, ux[:, 0].copy(), ux[:, 1].copy(), sigx)
@@ -417,13 +431,16 @@ class Machine:
             else:
                 tracked = True
         if tracked:
+            # beam matrices depend only on the longitudinal condition (not on offsets,
+            # kicks or losses): track them only for profiles, else take the cached ones
             out, fin, _ = self._track(c, s.corrector_x, s.corrector_y, m, want_profile=profile,
-                                      upto_bpm=upto_bpm)
+                                      upto_bpm=upto_bpm, track_sigma=profile)
             bx, by, trans = out["bx"][:n_read], out["by"][:n_read], out["bt"][:n_read]
             if upto_bpm is None:
                 ux = np.stack([fin["x"], fin["xp"]], 1)
                 uy = np.stack([fin["y"], fin["yp"]], 1)
-                ex, ey = self._final_emittance(fin["weight"], fin["energy"], ux, uy, fin["sigx"], fin["sigy"])
+                sigx, sigy = (fin["sigx"], fin["sigy"]) if profile else self._final_sigma(c)
+                ex, ey = self._final_emittance(fin["weight"], fin["energy"], ux, uy, sigx, sigy)
                 spread = correlated_energy_spread(fin["energy"], fin["weight"], self.bunch.n_energies)
             else:
                 ex = ey = spread = float("nan")
