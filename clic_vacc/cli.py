@@ -213,6 +213,9 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
+    except (ValueError, OSError, json.JSONDecodeError) as exc:  # ConfigError, SettingError are ValueErrors
+        print(f"clic_vacc {args.command}: error: {exc}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":
