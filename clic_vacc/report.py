@@ -64,6 +64,12 @@ def load_run(path: str) -> dict:
                 progress=progress, summary=summary, readback=readback, error=raw.get("_error"))
 
 
+def nominal_profiles(run: dict) -> list[np.ndarray]:
+    """Emittance profiles of nominal-condition pulses only: a test-beam pulse
+    (other charge, energy or optics) does not show the beam's emittance."""
+    return [p for p in run["profiles"] if run["is_nominal"].get(int(p[0]))]
+
+
 def make_report(path: str, out_dir: str) -> list[str]:
     import matplotlib
     matplotlib.use("Agg")
@@ -87,13 +93,15 @@ def make_report(path: str, out_dir: str) -> list[str]:
     ax.legend()
     files.append(save_figure(fig, out_dir, "trajectory.png"))
 
-    if run["profiles"]:
+    profiles = nominal_profiles(run)
+    if profiles:
         fig, ax = plt.subplots(figsize=(9, 4.5))
         n = len(s_bpm)
-        for prof, label in ((run["profiles"][0], "first"), (run["profiles"][-1], "last")):
+        for prof, label in ((profiles[0], "first"), (profiles[-1], "last")):
             ax.semilogy(s_bpm, prof[1:1 + n], label=f"{label} (pulse {int(prof[0])}) y")
         ax.set_xlabel("s [m]")
         ax.set_ylabel(r"$\gamma\epsilon_y$ [m rad] (truth)")
+        ax.set_title("emittance along the linac, nominal-condition pulses")
         ax.legend()
         files.append(save_figure(fig, out_dir, "emittance_vs_s.png"))
 

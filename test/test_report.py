@@ -14,7 +14,7 @@ rclpy = pytest.importorskip("rclpy")
 from std_msgs.msg import Float64MultiArray, String  # noqa: E402
 
 from clic_vacc.mcap_log import Ros2McapWriter  # noqa: E402
-from clic_vacc.report import load_run, make_report  # noqa: E402
+from clic_vacc.report import load_run, make_report, nominal_profiles  # noqa: E402
 from clic_vacc_nodes.ros_schema import message_definition, serialize_cdr, type_hash  # noqa: E402
 
 
@@ -43,6 +43,8 @@ def _write_log(path, n_bpm=4, n_cor=2, nominal=6e9):
             w.write("/clic/bpm/y", serialize_cdr(_arr([pid, 0, 0, pop, delta, 1, 1, 0] + [pid * 1e-6] * n_bpm)), t)
             w.write("/clic/truth/emittance", serialize_cdr(_arr([pid, 5e-7, ey])), t)
         w.write("/clic/truth/emittance_profile", serialize_cdr(_arr([1] + [1e-8] * n_bpm + [5e-7] * n_bpm)), t)
+        # a test-beam pulse's profile (pulse 2 is at N/10): the report must not show it
+        w.write("/clic/truth/emittance_profile", serialize_cdr(_arr([2] + [3e-9] * n_bpm + [5e-7] * n_bpm)), t)
         prog = String(); prog.data = json.dumps(dict(window=0, n_windows=1))
         w.write("/clic/correction/progress", serialize_cdr(prog), t)
         w.write("/clic/corrector/readback", serialize_cdr(_arr([1, 3, 1e-6, -1e-6, 2e-6, -2e-6])), t)
@@ -53,6 +55,8 @@ def test_report_reads_the_run_and_writes_plots(tmp_path):
     _write_log(log)
     run = load_run(log)
     assert run["is_nominal"] == {1: True, 2: False, 3: True}
+    assert [int(p[0]) for p in run["profiles"]] == [1, 2]
+    assert [int(p[0]) for p in nominal_profiles(run)] == [1]
     files = make_report(log, str(tmp_path / "report"))
     names = {f.rsplit("/", 1)[-1] for f in files}
     assert names == {"trajectory.png", "emittance_vs_s.png", "emittance_vs_iteration.png", "correctors.png",
