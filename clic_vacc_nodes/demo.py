@@ -54,7 +54,7 @@ def main(argv=None) -> int:
     for f in glob.glob(os.path.join(out, "*.mcap")):
         os.remove(f)  # one log per demo run
     sim_cmd = [executable("linac_sim")] + ros_args(dict(machine=args.machine, seed=args.seed, rate_hz=0.0,
-                                                         latency_pulses=1, truth_profile_every=500,
+                                                         latency_pulses=1, truth_profile_every=100,
                                                          log_dir=out))
     dw_cmd = [executable("dw_corrector")] + ros_args(dict(method=args.method, response="measured",
                                                           timeout_s=60.0))
@@ -72,6 +72,7 @@ def main(argv=None) -> int:
                 if time.monotonic() - t0 > args.timeout:
                     dw.send_signal(signal.SIGINT)
             rc = dw.wait()
+            time.sleep(5.0)  # some pulses (and a truth profile) under the final settings
         finally:
             sim.send_signal(signal.SIGINT)  # closes the MCAP log cleanly
             try:
