@@ -82,7 +82,11 @@ class CorrectionSettings:
     charge_ratio: float = 0.1  # test-beam charge N/10
     dtheta: float = 5e-6  # response-measurement kick [rad]
     pulses: int = 1  # pulses averaged per reading
-    svd_cut: float = 1e-4  # singular values below cut * s_max are dropped
+    # singular values below cut * s_max are dropped. 1e-2 (was 1e-4): at 1e-4 window
+    # solutions reached 230 urad against the 100 urad limit and the clamped kicks lost
+    # the beam (machine A seed 2, even without BPM noise); at 1e-2 they stay near the
+    # 5 urad that 10 um quadrupole offsets need, with the same fitted trajectory
+    svd_cut: float = 1e-2
     tikhonov: float = 0.0  # extra ridge term (relative to s_max^2)
     gain: float = 1.0
     iterations: int = 1  # per window

@@ -72,7 +72,9 @@ def projected_emittance(weight, energy, u, up, sig):
     spp /= wsum
     sup /= wsum
     det = suu * spp - sup * sup
-    return math.sqrt(det) if det > 0.0 else 0.0
+    if not det >= 0.0:
+        return np.nan  # overflowed coordinates: no meaningful emittance
+    return math.sqrt(det)
 
 
 @njit(cache=True, fastmath=False)
@@ -196,9 +198,10 @@ def track(atype, apre, aidx, final_drift, struct_length,
                     _drift_sigma(sigx, m, L)
                     _drift_sigma(sigy, m, L)
                 w = weight[m]
-                wsum += w
-                mx += w * x[m]
-                my += w * y[m]
+                if w > 0.0:  # a lost macroparticle's coordinates may have run off to inf
+                    wsum += w
+                    mx += w * x[m]
+                    my += w * y[m]
             bpm_trans[b] = wsum
             if wsum > 0.0:
                 bpm_x[b] = mx / wsum - bpm_dx[b]

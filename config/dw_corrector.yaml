@@ -21,7 +21,7 @@ dw_corrector:
     charge_ratio: 0.1               # test-beam charge / nominal charge (seed: 0.1)
     dtheta: 5.0e-06                 # response-measurement kick [rad]
     pulses: 1                       # pulses averaged per reading
-    svd_cut: 0.0001                 # singular values below svd_cut * s_max are dropped
+    svd_cut: 0.01                   # singular values below svd_cut * s_max are dropped (docs/model.md)
     tikhonov: 0.0                   # ridge term relative to s_max^2
     gain: 1.0                       # fraction of the computed kick change applied, (0, 1]
     iterations: 1                   # iterations per window
