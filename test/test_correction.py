@@ -37,12 +37,13 @@ def growth(e, e0):
 
 
 # stated factors: median (3 seeds) growth reduction against the uncorrected machine,
-# whose vertical emittance grows by about 1e4 here. Measured when written: one-to-one 183,
-# DFS 510, DFS-quad 198, WFS 408, DF+WF 279, MW 5959, MW+DF 4359, DW 19927; the bounds
-# keep a margin of 2-4 for noise. Methods that see the wakefield must do far better.
+# whose vertical emittance grows by about 1e4 here. Measured with the default settings
+# (svd_cut 1e-2): one-to-one 154, DFS 554, DFS-quad 95, WFS 331, DF+WF 384, MW 28353,
+# MW+DF 23620, DW 42042; the bounds keep a margin of 2-5 for noise. Methods that see
+# the wakefield (charge change) must do far better.
 @pytest.mark.parametrize("method, factor", [
     ("one-to-one", 50.0), ("DFS", 100.0), ("DFS-quad", 50.0), ("WFS", 100.0), ("DF+WF", 100.0),
-    ("MW", 1000.0), ("MW+DF", 1000.0), ("DW", 5000.0),
+    ("MW", 5000.0), ("MW+DF", 5000.0), ("DW", 10000.0),
 ])
 def test_each_method_reduces_growth(cfg, uncorrected, initial, method, factor):
     ratios = []
