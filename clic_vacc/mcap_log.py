@@ -33,7 +33,9 @@ flush, so a killed process loses at most about one flush interval.
 from __future__ import annotations
 
 import logging
+import contextlib
 import os
+import signal
 import threading
 import time
 from dataclasses import dataclass, field
@@ -116,6 +118,29 @@ def qos_profiles_yaml(profiles: Sequence[dict]) -> str:
     return yaml.safe_dump(profiles, sort_keys=False, default_flow_style=False).rstrip("\n")
 
 
+_DEFERRED_SIGNALS = {signal.SIGINT, signal.SIGTERM}
+
+
+@contextlib.contextmanager
+def _signals_deferred():
+    """Hold SIGINT/SIGTERM while a record is written.
+
+    Python raises KeyboardInterrupt at any bytecode boundary of the main
+    thread; inside mcap's writer that can leave a chunk on disk without its
+    index, or a summary with stale offsets. Blocking the signals for the few
+    microseconds of a write makes them arrive just after it instead. Other
+    threads never receive Python signal exceptions, so they need nothing.
+    """
+    if threading.current_thread() is not threading.main_thread() or not hasattr(signal, "pthread_sigmask"):
+        yield
+        return
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, _DEFERRED_SIGNALS)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
 class _UnbufferedFile:
     """Write-only file without a user-space buffer.
 
@@ -128,19 +153,20 @@ class _UnbufferedFile:
 
     def __init__(self, path: str):
         self._fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
-        self._pos = 0
 
     def write(self, data) -> int:
-        view = memoryview(data)
+        view = memoryview(data).cast("B")  # count bytes, whatever the buffer's item size
         total = len(view)
         while view:  # os.write may write less than asked (signals, pipes)
             n = os.write(self._fd, view)
             view = view[n:]
-        self._pos += total
         return total
 
     def tell(self) -> int:
-        return self._pos
+        # the file's own position, not a running count: a KeyboardInterrupt (SIGINT at
+        # shutdown) can land between os.write returning and any bookkeeping, and the
+        # summary offsets written by close() must still be exact
+        return os.lseek(self._fd, 0, os.SEEK_CUR)
 
     def flush(self) -> None:
         pass  # nothing buffered here
@@ -285,7 +311,7 @@ class Ros2McapWriter:
         channel; with another type it raises ``ValueError`` (one topic, one
         type, as in rosbag2).
         """
-        with self._lock:
+        with self._lock, _signals_deferred():
             self._check_open()
             if topic in self._topics:
                 info = self._topics[topic]
@@ -331,7 +357,7 @@ class Ros2McapWriter:
         :param publish_time_ns: send time; defaults to ``log_time_ns``.
         :param sequence: MCAP sequence number (uint32; 0 = unknown).
         """
-        with self._lock:
+        with self._lock, _signals_deferred():
             self._check_open()
             info = self._topics.get(topic)
             if info is None:
@@ -362,14 +388,14 @@ class Ros2McapWriter:
         Call it from a timer when messages may stop arriving, so the last ones
         do not wait in memory for the next message.
         """
-        with self._lock:
+        with self._lock, _signals_deferred():
             if self._closed:
                 return False
             return self._flush_if_due_locked()
 
     def flush(self) -> None:
         """Finish the open chunk now and hand everything to the OS."""
-        with self._lock:
+        with self._lock, _signals_deferred():
             self._check_open()
             self._flush_locked()
 
@@ -378,7 +404,7 @@ class Ros2McapWriter:
 
         Idempotent; also called by ``__exit__`` and on garbage collection.
         """
-        with self._lock:
+        with self._lock, _signals_deferred():
             if self._closed:
                 return
             self._closed = True

@@ -627,3 +627,41 @@ def test_time_based_flush(tmp_path):
     assert log_summary(path).message_count == 3
     with pytest.raises(ValueError):
         w.write("/x", b"", 4)
+
+
+def test_sigint_during_a_write_loses_nothing(tmp_path, monkeypatch):
+    """SIGINT at shutdown (KeyboardInterrupt) may arrive while a chunk is being
+    written; the writer defers it to the end of the record, so every chunk is
+    indexed and the summary offsets are exact (regression: a 200 MB demo log had
+    a summary the seeking reader could not find)."""
+    import os as _os
+    import signal as _signal
+
+    from mcap.reader import make_reader
+
+    from clic_vacc import mcap_log
+
+    path = str(tmp_path / "interrupted.mcap")
+    w = mcap_log.Ros2McapWriter(path, chunk_size=1024)
+    w.add_topic("/t", "std_msgs/msg/String", "string data\n", "RIHS01_" + "0" * 64, [])
+    real_write = _os.write
+    calls = {"n": 0}
+
+    def write_with_signal(fd, data):
+        calls["n"] += 1
+        if calls["n"] == 5:
+            _os.kill(_os.getpid(), _signal.SIGINT)  # arrives in the middle of a chunk write
+        return real_write(fd, data)
+
+    monkeypatch.setattr(mcap_log.os, "write", write_with_signal)
+    with pytest.raises(KeyboardInterrupt):
+        for i in range(1000):
+            w.write("/t", b"\x00\x01\x00\x00" + (8).to_bytes(4, "little") + b"message\x00", i)
+    monkeypatch.setattr(mcap_log.os, "write", real_write)
+    assert calls["n"] >= 5
+    w.close()
+    with open(path, "rb") as fh:
+        reader = make_reader(fh)
+        summary = reader.get_summary()  # found through the footer's offsets
+        read = sum(1 for _ in reader.iter_messages())  # through the chunk indexes
+    assert summary.statistics.message_count == read == w.message_count
