@@ -118,27 +118,38 @@ def qos_profiles_yaml(profiles: Sequence[dict]) -> str:
     return yaml.safe_dump(profiles, sort_keys=False, default_flow_style=False).rstrip("\n")
 
 
-_DEFERRED_SIGNALS = {signal.SIGINT, signal.SIGTERM}
+_DEFERRED_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
 
 @contextlib.contextmanager
 def _signals_deferred():
-    """Hold SIGINT/SIGTERM while a record is written.
+    """Run the Python handlers of SIGINT/SIGTERM only after a record is written.
 
-    Python raises KeyboardInterrupt at any bytecode boundary of the main
-    thread; inside mcap's writer that can leave a chunk on disk without its
-    index, or a summary with stale offsets. Blocking the signals for the few
-    microseconds of a write makes them arrive just after it instead. Other
-    threads never receive Python signal exceptions, so they need nothing.
+    Python raises KeyboardInterrupt (or runs a SIGTERM handler) at any bytecode
+    boundary of the main thread; inside mcap's writer that can leave a chunk on
+    disk without its index, or a summary with stale offsets. While a record is
+    written the handlers are swapped for one that only notes the signal, and the
+    real handlers run right after. Masking the signal would not do: with other
+    threads alive the kernel delivers it to one of them and Python still runs the
+    handler in the main thread. Other threads never run signal handlers.
     """
-    if threading.current_thread() is not threading.main_thread() or not hasattr(signal, "pthread_sigmask"):
+    if threading.current_thread() is not threading.main_thread():
         yield
         return
-    old = signal.pthread_sigmask(signal.SIG_BLOCK, _DEFERRED_SIGNALS)
+    pending = []
+    saved = {}
+    for sig in _DEFERRED_SIGNALS:
+        handler = signal.getsignal(sig)
+        if callable(handler):  # SIG_DFL/SIG_IGN act in C, never mid-bytecode
+            saved[sig] = handler
+            signal.signal(sig, lambda signum, frame: pending.append((signum, frame)))
     try:
         yield
     finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+        for sig, handler in saved.items():
+            signal.signal(sig, handler)
+        for signum, frame in pending:
+            saved[signum](signum, frame)
 
 
 class _UnbufferedFile:
@@ -615,6 +626,24 @@ def _messages(records, wanted, schemas, channels, result) -> Iterator[LogMessage
             schemas[record.id] = record
         elif isinstance(record, DataEnd):
             return  # the summary section repeats records but has no messages
+
+
+def read_log_definitions(path: Union[str, os.PathLike]) -> dict[str, bytes]:
+    """``{type_name: full ros2msg definition}`` of every schema in the log, found
+    by the same sequential scan as ``read_log`` (so also in a cut-off file);
+    with them a reader decodes CDR without ROS (e.g. mcap_ros2's decoder)."""
+    result = _ScanResult()
+    records = _scan_records(os.fspath(path), result)
+    out: dict[str, bytes] = {}
+    try:
+        for record in records:
+            if isinstance(record, Schema):
+                out[record.name] = record.data
+            elif isinstance(record, DataEnd):
+                break
+    finally:
+        records.close()
+    return out
 
 
 def read_rosbag2_metadata(path: Union[str, os.PathLike]) -> Optional[dict]:

@@ -21,18 +21,43 @@ N_STATE = 8  # state prefix of /clic/bpm/* (msg_docs/topics.md)
 
 
 def read_messages(path: str, topics: set[str]):
-    """{topic: [(log_time_ns, decoded message), ...]} for the wanted topics."""
+    """{topic: [(log_time_ns, decoded message), ...]} for the wanted topics.
+
+    A complete log is read through its summary (mcap's seeking reader). If the
+    summary is missing or damaged (a crash), the log is scanned record by
+    record up to its last complete chunk (`mcap_log.read_log`) and decoded
+    with mcap_ros2's CDR decoder from the stored definitions.
+    """
     from mcap.reader import make_reader
+    from mcap.records import Schema
     from mcap_ros2.decoder import DecoderFactory
 
     out = {t: [] for t in topics}
-    with open(path, "rb") as fh:
-        reader = make_reader(fh, decoder_factories=[DecoderFactory()])
-        try:
+    try:
+        with open(path, "rb") as fh:
+            reader = make_reader(fh, decoder_factories=[DecoderFactory()])
             for _schema, channel, message, decoded in reader.iter_decoded_messages(topics=list(topics)):
                 out[channel.topic].append((message.log_time, decoded))
-        except Exception as exc:  # truncated log: keep what was read
-            out["_error"] = str(exc)  # type: ignore[assignment]
+        return out
+    except Exception as exc:
+        error = f"summary unusable ({type(exc).__name__}: {exc}); read sequentially"
+    from .mcap_log import read_log, read_log_definitions
+
+    out = {t: [] for t in topics}
+    definitions = read_log_definitions(path)
+    factory, decoders, bad = DecoderFactory(), {}, 0
+    for m in read_log(path, topics=topics):
+        key = m.type_name
+        if key not in decoders:
+            # distinct ids: the factory caches its decoders by schema id
+            decoders[key] = factory.decoder_for("cdr", Schema(id=len(decoders) + 1, name=m.type_name,
+                                                              encoding="ros2msg",
+                                                              data=definitions.get(m.type_name, b"")))
+        try:
+            out[m.topic].append((m.log_time_ns, decoders[key](m.data)))
+        except Exception:
+            bad += 1  # a message cut by the crash: skip it, keep the rest
+    out["_error"] = error + (f", {bad} undecodable message(s) skipped" if bad else "")  # type: ignore[assignment]
     return out
 
 

@@ -73,3 +73,17 @@ def test_report_rejects_a_log_without_layout(tmp_path):
         pass
     with pytest.raises(ValueError, match="layout"):
         load_run(log)
+
+
+def test_report_reads_a_log_whose_end_is_missing(tmp_path):
+    log = str(tmp_path / "run.mcap")
+    _write_log(log)
+    full = load_run(log)
+    with open(log, "rb") as fh:
+        data = fh.read()
+    cut = str(tmp_path / "cut.mcap")
+    with open(cut, "wb") as fh:  # a crash: summary and footer never written
+        fh.write(data[: len(data) - 300])
+    run = load_run(cut)
+    assert run["error"] and "sequentially" in run["error"]
+    assert len(run["bpm"]) == len(full["bpm"]) and run["is_nominal"] == full["is_nominal"]
