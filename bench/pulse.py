@@ -6,7 +6,8 @@ median time per pulse. Two pulse kinds are timed:
   tracked  - full tracking of the sliced bunch (beam matrices, wakes, losses);
   linear   - Machine.pulse() for a fixed longitudinal condition, which reuses
              the exact linear responses (checked equal to tracking in tests).
-The last line is `pulse_ms: <median of Machine.pulse() over a correction-like mix>`.
+The last line is `pulse_ms: <median of Machine.pulse() with new corrector kicks
+every pulse, from the linear responses>`; `tracked_ms` above it is full tracking.
 """
 from __future__ import annotations
 
