@@ -160,7 +160,7 @@ class Machine:
         self._mslice = self.bunch.macro_slice().astype(np.int64)
         self._mweight = self.bunch.macro_weight()
         self._design: DesignOptics | None = None
-        self._model_resp: dict = {}
+        self._longitudinal_cache: dict[Condition, tuple] = {}
 
     # ------------------------------------------------------------------ layout
     @property
@@ -277,6 +277,14 @@ class Machine:
 
     # --------------------------------------------------------------- internals
     def _longitudinal(self, c: Condition):
+        """Kernel inputs fixed by the longitudinal condition (cached: every tracked pulse needs them)."""
+        if c not in self._longitudinal_cache:
+            if len(self._longitudinal_cache) >= 4 * MAX_CACHED_CONDITIONS:
+                self._longitudinal_cache.clear()
+            self._longitudinal_cache[c] = self._compute_longitudinal(c)
+        return self._longitudinal_cache[c]
+
+    def _compute_longitudinal(self, c: Condition):
         cfg, lat, b = self.cfg, self.lattice, self.bunch
         rf = slice_energy_gain(cfg.replace(longitudinal_wake=False), b, c.population,
                                cfg.gradient, cfg.structure_length)
@@ -486,15 +494,6 @@ class Machine:
             self._design = design_optics(self.lattice, self.cfg)
         return self._design
 
-    def model_response(self, energy_offset: float = 0.0, scale_f: float = 1.0, scale_d: float = 1.0,
-                       energy_offset_mode: str = "injection", gradient_scaling_end: float = 0.0):
-        """Wake-free design-optics response R (x, y) [m/rad] of every BPM to every
-        corrector, for an on-design single particle (optionally energy-offset or
-        with scaled chains): what the control room's optics model predicts."""
-        key = (energy_offset, scale_f, scale_d, energy_offset_mode, gradient_scaling_end)
-        if key not in self._model_resp:
-            self._model_resp[key] = design_response(self.lattice, self.cfg, *key)
-        return self._model_resp[key]
 
 
 def _design_single_particle(lat: Lattice, cfg: MachineConfig, energy_offset, scale_f, scale_d,
