@@ -18,8 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-ELECTRON_REST_ENERGY = 0.51099895e6  # eV
-ELEMENTARY_CHARGE = 1.602176634e-19  # C
+from .constants import ELECTRON_REST_ENERGY, ELEMENTARY_CHARGE  # noqa: F401 (re-exported)
 
 
 @dataclass

@@ -32,91 +32,60 @@ class ConfigError(ValueError):
     """A machine configuration is invalid; the message names the key."""
 
 
-# name -> (unit, kind, type). kinds: positive, nonneg, any, fraction, int>=1, bool, str
-_SCHEMA: dict[str, tuple[str, str, type]] = {
-    # energy and RF
-    "injection_energy": ("eV", "positive", float),
-    "final_energy": ("eV", "positive", float),
-    "rf_frequency": ("Hz", "positive", float),
-    "rf_phase": ("deg", "any", float),
-    "gradient": ("V/m", "positive", float),
-    # structure geometry (Bane fit inputs)
-    "iris_radius": ("m", "positive", float),
-    "cell_gap": ("m", "positive", float),
-    "cell_period": ("m", "positive", float),
-    "structure_length": ("m", "positive", float),
-    "structures_per_girder": ("1", "int>=1", int),
-    "girder_length": ("m", "positive", float),
-    # lattice
-    "quadrupole_length": ("m", "positive", float),
-    "phase_advance": ("deg", "positive", float),
-    "first_half_cell_girders": ("1", "int>=1", int),
-    "bpm_every_girders": ("1", "int>=1", int),
-    "match_transitions": ("1", "bool", bool),
-    # bunch
-    "bunch_population": ("particles", "positive", float),
-    "bunch_length": ("m", "positive", float),
-    "cut_tail": ("sigma_z", "positive", float),
-    "cut_head": ("sigma_z", "positive", float),
-    "n_slices": ("1", "int>=1", int),
-    "n_energies": ("1", "int>=1", int),
-    "energy_spread": ("1", "nonneg", float),
-    "emittance_x": ("m rad", "positive", float),
-    "emittance_y": ("m rad", "positive", float),
-    # imperfections and instrumentation
-    "quadrupole_offset_rms": ("m", "nonneg", float),
-    "structure_offset_rms": ("m", "nonneg", float),
-    "bpm_offset_rms": ("m", "nonneg", float),
-    "bpm_resolution": ("m", "nonneg", float),
-    "corrector_limit": ("rad", "positive", float),
-    # model switches
-    "transverse_wake": ("1", "bool", bool),
-    "longitudinal_wake": ("1", "bool", bool),
-    "linear_cache": ("1", "bool", bool),
-    "linear_guard": ("m", "positive", float),
-}
+def _param(unit: str, kind: str):
+    """A machine parameter: its unit and kind (positive, nonneg, any, int>=1, bool)."""
+    return dataclasses.field(metadata={"unit": unit, "kind": kind})
 
 
 @dataclass(frozen=True)
 class MachineConfig:
     """Validated machine parameters, SI units (energies in eV, angles in deg
-    where the name says phase/advance). See machines/*.yaml for provenance."""
+    where the name says phase/advance). See machines/*.yaml for provenance.
+
+    The fields are the schema: each has its unit and kind, and the loader
+    checks a machine file against them (`schema_units`)."""
 
     name: str
-    injection_energy: float
-    final_energy: float
-    rf_frequency: float
-    rf_phase: float
-    gradient: float
-    iris_radius: float
-    cell_gap: float
-    cell_period: float
-    structure_length: float
-    structures_per_girder: int
-    girder_length: float
-    quadrupole_length: float
-    phase_advance: float
-    first_half_cell_girders: int
-    bpm_every_girders: int
-    match_transitions: bool
-    bunch_population: float
-    bunch_length: float
-    cut_tail: float
-    cut_head: float
-    n_slices: int
-    n_energies: int
-    energy_spread: float
-    emittance_x: float
-    emittance_y: float
-    quadrupole_offset_rms: float
-    structure_offset_rms: float
-    bpm_offset_rms: float
-    bpm_resolution: float
-    corrector_limit: float
-    transverse_wake: bool
-    longitudinal_wake: bool
-    linear_cache: bool
-    linear_guard: float
+    # energy and RF
+    injection_energy: float = _param("eV", "positive")
+    final_energy: float = _param("eV", "positive")
+    rf_frequency: float = _param("Hz", "positive")
+    rf_phase: float = _param("deg", "any")
+    gradient: float = _param("V/m", "positive")
+    # structure geometry (Bane fit inputs)
+    iris_radius: float = _param("m", "positive")
+    cell_gap: float = _param("m", "positive")
+    cell_period: float = _param("m", "positive")
+    structure_length: float = _param("m", "positive")
+    structures_per_girder: int = _param("1", "int>=1")
+    girder_length: float = _param("m", "positive")
+    # lattice
+    quadrupole_length: float = _param("m", "positive")
+    phase_advance: float = _param("deg", "positive")
+    first_half_cell_girders: int = _param("1", "int>=1")
+    bpm_every_girders: int = _param("1", "int>=1")
+    match_transitions: bool = _param("1", "bool")
+    # bunch
+    bunch_population: float = _param("particles", "positive")
+    bunch_length: float = _param("m", "positive")
+    cut_tail: float = _param("sigma_z", "positive")
+    cut_head: float = _param("sigma_z", "positive")
+    n_slices: int = _param("1", "int>=1")
+    n_energies: int = _param("1", "int>=1")
+    energy_spread: float = _param("1", "nonneg")
+    emittance_x: float = _param("m rad", "positive")
+    emittance_y: float = _param("m rad", "positive")
+    # imperfections and instrumentation
+    quadrupole_offset_rms: float = _param("m", "nonneg")
+    structure_offset_rms: float = _param("m", "nonneg")
+    bpm_offset_rms: float = _param("m", "nonneg")
+    bpm_resolution: float = _param("m", "nonneg")
+    corrector_limit: float = _param("rad", "positive")
+    # model switches
+    transverse_wake: bool = _param("1", "bool")
+    longitudinal_wake: bool = _param("1", "bool")
+    linear_cache: bool = _param("1", "bool")
+    linear_guard: float = _param("m", "positive")
 
     def replace(self, **changes: Any) -> "MachineConfig":
         """A copy with some parameters changed, validated like a file."""
@@ -131,6 +100,13 @@ class MachineConfig:
 
     def as_dict(self) -> dict:
         return dataclasses.asdict(self)
+
+
+_TYPES = {"float": float, "int": int, "bool": bool}
+# name -> (unit, kind, type), derived from MachineConfig's fields
+_SCHEMA: dict[str, tuple[str, str, type]] = {
+    f.name: (f.metadata["unit"], f.metadata["kind"], _TYPES[f.type if isinstance(f.type, str) else f.type.__name__])
+    for f in dataclasses.fields(MachineConfig) if f.name != "name"}
 
 
 def _check_value(key: str, raw: Any) -> Any:
@@ -192,17 +168,24 @@ def _check_consistency(c: MachineConfig) -> None:
         raise ConfigError("linear_guard: must be smaller than iris_radius")
 
 
+def resolve_machine_file(name_or_path: str) -> str:
+    """Path of a machine YAML: an existing file, or a shipped name ('A', 'B', 'C', ...)."""
+    name_or_path = str(name_or_path)
+    if os.path.isfile(name_or_path):
+        return name_or_path
+    path = os.path.join(MACHINE_DIR, f"{name_or_path}.yaml")
+    if not os.path.isfile(path):
+        raise ConfigError(f"no machine config named {name_or_path!r} "
+                          f"(neither a file nor one of {available_machines()})")
+    return path
+
+
 def load_machine_config(name_or_path: str, **overrides: Any) -> MachineConfig:
     """Load machine 'A', 'B', 'C' (shipped files) or a YAML file path.
 
     ``overrides`` replace parameters after loading (validated the same way).
     """
-    path = name_or_path
-    if not os.path.exists(path):
-        path = os.path.join(MACHINE_DIR, f"{name_or_path}.yaml")
-    if not os.path.exists(path):
-        raise ConfigError(f"no machine config named {name_or_path!r} "
-                          f"(neither a file nor one of {available_machines()})")
+    path = resolve_machine_file(name_or_path)
     with open(path, "r", encoding="utf-8") as fh:
         doc = yaml.safe_load(fh)
     return parse_machine_document(doc, source=path, **overrides)
@@ -244,8 +227,7 @@ def available_machines() -> list[str]:
 
 def provenance(name_or_path: str) -> dict[str, dict]:
     """The raw {key: {value, unit, status, why}} entries, for docs and logs."""
-    path = name_or_path if os.path.exists(name_or_path) else os.path.join(MACHINE_DIR, f"{name_or_path}.yaml")
-    with open(path, "r", encoding="utf-8") as fh:
+    with open(resolve_machine_file(name_or_path), "r", encoding="utf-8") as fh:
         return yaml.safe_load(fh)["parameters"]
 
 
@@ -254,4 +236,4 @@ def schema_units() -> dict[str, str]:
 
 
 __all__ = ["ConfigError", "MachineConfig", "load_machine_config", "parse_machine_document",
-           "available_machines", "provenance", "schema_units"]
+           "available_machines", "provenance", "resolve_machine_file", "schema_units"]

@@ -59,41 +59,69 @@ class ScheduleEntry:
     overrides: dict
 
 
+SCHEDULE_OVERRIDES = ("method", "weight_abs", "weight_diff", "weight_wake", "weight_disp", "iterations", "gain")
+
+
+def _setting(default, doc: str, unit: str = "", range_=None, choices=None, factory=None):
+    """A correction setting with its documentation, unit and allowed values:
+    the one home of what dw_corrector declares as ROS parameters and what
+    `CorrectionSettings.validate` enforces. range_ = (lo, hi, lo_open, hi_open)."""
+    meta = {"doc": doc, "unit": unit, "range": range_, "choices": choices}
+    if factory is not None:
+        return field(default_factory=factory, metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+_INT = (1, 1_000_000, False, False)
+_WEIGHT = (0.0, 1e12, False, False)
+
+
 @dataclass
 class CorrectionSettings:
     """All knobs of a correction run (defaults: the seed's DW set-up).
 
     Units: delta [1], dtheta [rad], s [m]; weights dimensionless relative to
-    the trajectory term.
+    the trajectory term. Every field carries its doc, unit and allowed
+    range in its metadata (`setting_docs()`).
     """
 
-    method: str = "DW"
-    response: str = "measured"
-    planes: str = "xy"
-    window_correctors: int = 18  # seed: 18 quadrupoles = 9 cells
-    window_bpms: int = 50  # seed: 50 BPMs downstream of the first corrector
-    bpms_cover_window: bool = True  # extend the BPMs at least to the quadrupole after the window
-    overlap: int = 9  # correctors shared by successive windows (seed: 9 half-cells)
-    weight_abs: float = 1.0
-    weight_diff: float = 100.0  # seed: best at about 100 (10-100x the trajectory term)
-    weight_wake: float = 100.0  # MW+DF (charge term) and DF+WF (detuning term)
-    weight_disp: float = 100.0  # MW+DF and DF+WF (energy term)
-    delta: float = 0.01  # test-beam energy offset / chain detuning
-    charge_ratio: float = 0.1  # test-beam charge N/10
-    dtheta: float = 5e-6  # response-measurement kick [rad]
-    pulses: int = 1  # pulses averaged per reading
+    method: str = _setting("DW", "correction method", choices=METHODS)
+    response: str = _setting("measured", "'measured' (kick each corrector +-dtheta, central difference) or "
+                             "'model' (wake-free design optics)", choices=RESPONSES)
+    planes: str = _setting("xy", "planes to correct", choices=("x", "y", "xy"))
+    window_correctors: int = _setting(18, "correctors per window (seed: 18 quadrupoles = 9 cells)", range_=_INT)
+    window_bpms: int = _setting(50, "BPMs per window downstream of its first corrector (seed: 50)", range_=_INT)
+    bpms_cover_window: bool = _setting(True, "extend the window's BPMs at least to the quadrupole after its "
+                                       "last corrector (at high energy 50 BPMs span fewer cells than 18 quadrupoles)")
+    overlap: int = _setting(9, "correctors shared by successive windows (seed: 9), < window_correctors",
+                            range_=(0, 1_000_000, False, False))
+    weight_abs: float = _setting(1.0, "weight of the trajectory term |u0 + R0 theta|^2", range_=_WEIGHT)
+    weight_diff: float = _setting(100.0, "weight of each difference term (seed: best at about 100, 10-100x the "
+                                  "trajectory term)", range_=_WEIGHT)
+    weight_wake: float = _setting(100.0, "MW+DF: weight of the charge term; DF+WF: of the opposite-detuning term",
+                                  range_=_WEIGHT)
+    weight_disp: float = _setting(100.0, "MW+DF: weight of the energy term; DF+WF: of the same-sign detuning term",
+                                  range_=_WEIGHT)
+    delta: float = _setting(0.01, "test-beam relative energy offset / chain detuning", "1",
+                            range_=(0.0, 0.1, True, False))
+    charge_ratio: float = _setting(0.1, "test-beam charge / nominal charge (seed: 0.1)", "1",
+                                   range_=(0.0, 1.0, True, True))
+    dtheta: float = _setting(5e-6, "response-measurement kick", "rad", range_=(0.0, 1e-3, True, False))
+    pulses: int = _setting(1, "pulses averaged per reading", range_=_INT)
     # singular values below cut * s_max are dropped. 1e-2 (was 1e-4): at 1e-4 window
     # solutions reached 230 urad against the 100 urad limit and the clamped kicks lost
     # the beam (machine A seed 2, even without BPM noise); at 1e-2 they stay near the
     # 5 urad that 10 um quadrupole offsets need, with the same fitted trajectory
-    svd_cut: float = 1e-2
-    tikhonov: float = 0.0  # extra ridge term (relative to s_max^2)
-    gain: float = 1.0
-    iterations: int = 1  # per window
-    passes: int = 1  # sweeps over the whole line
-    s_start: float = 0.0
-    s_stop: float = math.inf
-    schedule: list = field(default_factory=list)  # list of ScheduleEntry or dicts
+    svd_cut: float = _setting(1e-2, "singular values below svd_cut * s_max are dropped (docs/model.md)",
+                              range_=(0.0, 1.0, False, False))
+    tikhonov: float = _setting(0.0, "ridge term relative to s_max^2", range_=(0.0, 1e6, False, False))
+    gain: float = _setting(1.0, "fraction of the computed kick change applied", range_=(0.0, 1.0, True, False))
+    iterations: int = _setting(1, "iterations per window", range_=(1, 1000, False, False))
+    passes: int = _setting(1, "sweeps over the whole line", range_=(1, 1000, False, False))
+    s_start: float = _setting(0.0, "first corrector position to correct", "m")
+    s_stop: float = _setting(math.inf, "correct correctors before this position (inf = to the end)", "m")
+    schedule: list = _setting(None, "list of {until_s: <m>, method/weight_*/iterations/gain: ...} overrides "
+                              "along the line; [] = none", factory=list)
 
     def __post_init__(self):
         self.schedule = [e if isinstance(e, ScheduleEntry) else ScheduleEntry(
@@ -101,32 +129,12 @@ class CorrectionSettings:
         self.validate()
 
     def validate(self) -> None:
-        if self.method not in METHODS:
-            raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
-        if self.response not in RESPONSES:
-            raise ValueError(f"response must be one of {RESPONSES}, got {self.response!r}")
-        if self.planes not in ("x", "y", "xy"):
-            raise ValueError("planes must be 'x', 'y' or 'xy'")
-        for k in ("window_correctors", "window_bpms", "pulses", "iterations", "passes"):
-            if int(getattr(self, k)) < 1:
-                raise ValueError(f"{k} must be >= 1")
-        if not 0 <= self.overlap < self.window_correctors:
+        for f in dataclasses.fields(self):
+            _check_field(f, getattr(self, f.name))
+        if not self.overlap < self.window_correctors:
             raise ValueError("overlap must be in [0, window_correctors)")
-        for k in ("weight_abs", "weight_diff", "weight_wake", "weight_disp", "svd_cut", "tikhonov"):
-            v = getattr(self, k)
-            if not (math.isfinite(v) and v >= 0):
-                raise ValueError(f"{k} must be finite and >= 0")
-        if not (0 < self.delta <= 0.1):
-            raise ValueError("delta must be in (0, 0.1]")
-        if not (0 < self.charge_ratio < 1):
-            raise ValueError("charge_ratio must be in (0, 1)")
-        if not (0 < self.gain <= 1):
-            raise ValueError("gain must be in (0, 1]")
-        if not (self.dtheta > 0 and math.isfinite(self.dtheta)):
-            raise ValueError("dtheta must be > 0")
         for e in self.schedule:
-            unknown = set(e.overrides) - {"method", "weight_abs", "weight_diff", "weight_wake",
-                                          "weight_disp", "iterations", "gain"}
+            unknown = set(e.overrides) - set(SCHEDULE_OVERRIDES)
             if unknown:
                 raise ValueError(f"schedule entry at {e.until_s} m: cannot override {sorted(unknown)}")
             if "method" in e.overrides and e.overrides["method"] not in METHODS:
@@ -172,6 +180,38 @@ class CorrectionSettings:
             return [(BeamCondition(charge_ratio=q, energy_offset=d), self.weight_diff),
                     (BeamCondition(charge_ratio=q, energy_offset=-d), self.weight_diff)]
         raise ValueError(m)
+
+
+def _check_field(f, value) -> None:
+    meta = f.metadata
+    if meta.get("choices") is not None and value not in meta["choices"]:
+        raise ValueError(f"{f.name} must be one of {meta['choices']}, got {value!r}")
+    rng = meta.get("range")
+    if rng is None:
+        if f.type in ("float",) and (not isinstance(value, (int, float)) or math.isnan(value)):
+            raise ValueError(f"{f.name} must be a number, got {value!r}")
+        return
+    lo, hi, lo_open, hi_open = rng
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise ValueError(f"{f.name} must be a finite number in {_range_text(rng)}, got {value!r}")
+    if f.type == "int" and value != int(value):
+        raise ValueError(f"{f.name} must be an integer, got {value!r}")
+    if value < lo or value > hi or (lo_open and value == lo) or (hi_open and value == hi):
+        raise ValueError(f"{f.name} must be in {_range_text(rng)}, got {value!r}")
+
+
+def _range_text(rng) -> str:
+    lo, hi, lo_open, hi_open = rng
+    return f"{'(' if lo_open else '['}{lo:g}, {hi:g}{')' if hi_open else ']'}"
+
+
+def setting_docs() -> list[dict]:
+    """name, default, doc, unit, range (lo, hi, lo_open, hi_open) and choices of every setting."""
+    out = []
+    for f in dataclasses.fields(CorrectionSettings):
+        default = f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
+        out.append(dict(name=f.name, default=default, type=f.type, **f.metadata))
+    return out
 
 
 @dataclass

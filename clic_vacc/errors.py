@@ -7,22 +7,21 @@ loaded from a file (.npz or .json) so another code or a survey can supply it.
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, fields
 
 import numpy as np
 
 from .config import MachineConfig
+from .kernels import Errors
 from .lattice import Lattice
 
 
-@dataclass
-class Misalignment:
-    quad_dx: np.ndarray
-    quad_dy: np.ndarray
-    struct_dx: np.ndarray
-    struct_dy: np.ndarray
-    bpm_dx: np.ndarray
-    bpm_dy: np.ndarray
+class Misalignment(Errors):
+    """Offsets [m] of every quadrupole, structure and BPM, x and y.
+
+    It is the kernel's `Errors` group itself (the same six fields), with the
+    ways to make, check, save and load one."""
+
+    __slots__ = ()
 
     @classmethod
     def zero(cls, lattice: Lattice) -> "Misalignment":
@@ -31,7 +30,7 @@ class Misalignment:
 
     @classmethod
     def random(cls, cfg: MachineConfig, lattice: Lattice, seed: int) -> "Misalignment":
-        rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence([int(seed), 0x3151])))
+        rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0x3151]))
         nq, ns, nb = lattice.n_quads, lattice.n_structures, lattice.n_bpms
         return cls(
             quad_dx=rng.normal(0.0, cfg.quadrupole_offset_rms, nq),
@@ -44,16 +43,16 @@ class Misalignment:
 
     def check(self, lattice: Lattice) -> None:
         want = {"quad": lattice.n_quads, "struct": lattice.n_structures, "bpm": lattice.n_bpms}
-        for f in fields(self):
-            arr = getattr(self, f.name)
-            n = want[f.name.split("_")[0]]
+        for name in self._fields:
+            arr = getattr(self, name)
+            n = want[name.split("_")[0]]
             if arr.shape != (n,):
-                raise ValueError(f"misalignment {f.name}: expected {n} values, got shape {arr.shape}")
+                raise ValueError(f"misalignment {name}: expected {n} values, got shape {arr.shape}")
             if not np.all(np.isfinite(arr)):
-                raise ValueError(f"misalignment {f.name}: contains NaN or inf")
+                raise ValueError(f"misalignment {name}: contains NaN or inf")
 
     def save(self, path: str) -> None:
-        data = {f.name: getattr(self, f.name) for f in fields(self)}
+        data = self._asdict()
         if path.endswith(".json"):
             with open(path, "w", encoding="utf-8") as fh:
                 json.dump({k: v.tolist() for k, v in data.items()} | {"unit": "m"}, fh)
@@ -69,7 +68,7 @@ class Misalignment:
         else:
             with np.load(path) as z:
                 raw = {k: z[k] for k in z.files}
-        names = {f.name for f in fields(cls)}
+        names = set(cls._fields)
         if set(raw) != names:
             raise ValueError(f"misalignment file {path}: expected keys {sorted(names)}, got {sorted(raw)}")
         mis = cls(**{k: np.asarray(raw[k], dtype=float) for k in names})

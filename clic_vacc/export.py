@@ -15,7 +15,7 @@ import os
 
 import numpy as np
 
-from .lattice import ELEMENT_NAMES, QUADRUPOLE, STRUCTURE, BPM
+from .constants import BPM, ELEMENT_NAMES, QUADRUPOLE, STRUCTURE
 from .machine import Machine
 
 COLUMNS = ("index", "type", "s_end", "length", "strength", "design_energy", "dx", "dy", "chain")

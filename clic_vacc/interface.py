@@ -16,7 +16,8 @@ import numpy as np
 
 from .config import MachineConfig
 from .lattice import Lattice, build_lattice
-from .machine import Machine, design_response
+from .machine import Machine
+from .optics import design_response
 
 
 @dataclass(frozen=True)

@@ -1,18 +1,35 @@
 """The tracking kernel: one compiled loop over the flat lattice arrays.
 
-State per macroparticle m (arrays of length n_macro):
-    energy [eV], x, xp, y, yp [m, rad], sigma_x, sigma_y [(n_macro, 3): s11 m^2, s12 m rad, s22 rad^2],
-    weight (charge fraction; set to 0 when the macroparticle is lost).
+The kernel's inputs are grouped into named tuples, so that two arrays of the
+same shape cannot be swapped silently (a wrong group is a type error at
+compile time, a wrong field name an attribute error):
 
-Element maps (thin-lens quadrupole, split-step structure):
-  drift L:      y += L y', sigma drifted;
+    LatticeArrays  the compiled line: thin actions and the drifts between them
+    Errors         misalignments of quadrupoles, structures and BPMs [m]
+    Longitudinal   everything fixed by the longitudinal condition: chain-scaled
+                   quadrupole strengths, RF gain, beam loading, wake matrix
+    Kicks          corrector kicks times the design energy [eV]
+    BeamState      the macroparticles (updated in place)
+    BpmOut         what the BPMs record (written in place)
+    TrackOptions   where to start and what to compute
+
+State per macroparticle m: energy [eV], x, xp, y, yp [m, rad], beam
+matrices sigx, sigy [(n_macro, 3): s11 m^2, s12 m rad, s22 rad^2], weight
+(charge fraction; set to 0 when the macroparticle is lost).
+
+Element maps (thin-lens quadrupole, split-step structure piece):
+  drift L:      u += L u', beam matrix drifted;
   quadrupole:   y' += (k1l E_design / E)(y - y_quad) in y (focusing sign in x),
                 plus the corrector kick theta E_design / E;
-  structure:    half drift; energy gain of the slice (RF - beam loading);
-                y' *= E_old / E_new (adiabatic damping); transverse wake kick
-                L sum_j T[i, j] (y_j - y_struct) / E_new from the slices ahead;
-                half drift. A macroparticle whose centroid leaves the iris
-                aperture is lost (weight 0, removed from the wake sum);
+  structure:    (the drift to its centre comes before) energy gain of the
+                slice, (f rf_gain - beam_loss) * length; y' *= E_old / E_new
+                (adiabatic damping); transverse wake kick
+                length * sum_{j <= i} wake[i, j] (y_j - y_struct) / E_new from
+                the slices ahead and the slice's own charge ahead of it. A
+                macroparticle whose centroid leaves the iris aperture is lost
+                (weight 0, removed from the wake sum). A structure may be
+                compiled as several pieces (several wake kicks), each with its
+                share of the length;
   BPM:          records the charge-weighted centroid of the surviving charge,
                 the transmitted fraction, and optionally the projected
                 normalized emittance.
@@ -20,22 +37,96 @@ Element maps (thin-lens quadrupole, split-step structure):
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
 
-from .beam import ELECTRON_REST_ENERGY
-
-DRIFT, STRUCTURE, QUADRUPOLE, BPM = 0, 1, 2, 3
+from .constants import BPM, DRIFT, ELECTRON_REST_ENERGY, QUADRUPOLE, STRUCTURE
 
 
-@njit(cache=True, inline="always")
-def _drift_sigma(s, m, L):
-    s[m, 0] += L * (2.0 * s[m, 1] + L * s[m, 2])
-    s[m, 1] += L * s[m, 2]
+class LatticeArrays(NamedTuple):
+    """The line as thin actions (structure piece centre, quadrupole, BPM)."""
+
+    action_type: np.ndarray  # int8 element code (constants.STRUCTURE, QUADRUPOLE, BPM)
+    action_pre: np.ndarray  # drift before the action [m]
+    action_index: np.ndarray  # int64 index into the per-type table
+    action_length: np.ndarray  # structure pieces: the length they stand for [m]; 0 otherwise
+    final_drift: float  # from the last action to the line end [m]
 
 
-@njit(cache=True)
+class Errors(NamedTuple):
+    """Transverse offsets [m] of every quadrupole, structure and BPM."""
+
+    quad_dx: np.ndarray
+    quad_dy: np.ndarray
+    struct_dx: np.ndarray
+    struct_dy: np.ndarray
+    bpm_dx: np.ndarray
+    bpm_dy: np.ndarray
+
+
+class Longitudinal(NamedTuple):
+    """Kernel inputs fixed by the longitudinal condition.
+
+    quad_strength[q] = k1l * E_design * chain scale [eV/m];
+    struct_factor[k]: RF amplitude factor of structure k (gradient scaling);
+    rf_gain[i], beam_loss[i]: energy gain of slice i per metre of structure
+    from RF and its loss to the longitudinal wake [eV/m]; a piece of length
+    L gains (struct_factor * rf_gain - beam_loss) * L;
+    wake[i, j] = e q_j W_T(i <- j) / (nominal charge fraction of slice j)
+    [V/m^2], lower triangular (j <= i; the diagonal is the slice's own
+    charge ahead of itself), so the kick sums surviving weight-scaled offsets.
+    """
+
+    quad_strength: np.ndarray
+    struct_factor: np.ndarray
+    rf_gain: np.ndarray
+    beam_loss: np.ndarray
+    wake: np.ndarray
+    mslice: np.ndarray  # int64 slice of every macroparticle
+    n_slices: int
+
+
+class Kicks(NamedTuple):
+    """Corrector kick times the quadrupole's design energy [eV] (theta E_design)."""
+
+    x: np.ndarray
+    y: np.ndarray
+
+
+class BeamState(NamedTuple):
+    energy: np.ndarray  # [eV]
+    x: np.ndarray  # [m]
+    xp: np.ndarray  # [rad]
+    y: np.ndarray
+    yp: np.ndarray
+    sigx: np.ndarray  # (n_macro, 3) beam matrices
+    sigy: np.ndarray
+    weight: np.ndarray  # charge fraction, 0 = lost
+
+
+class BpmOut(NamedTuple):
+    x: np.ndarray  # centroid - BPM offset [m], NaN if nothing survives
+    y: np.ndarray
+    transmission: np.ndarray  # surviving charge fraction
+    emittance_x: np.ndarray  # normalized projected emittance [m rad] (if requested)
+    emittance_y: np.ndarray
+
+
+class TrackOptions(NamedTuple):
+    start: int  # first action to track
+    aperture: float  # iris radius for loss [m]; 1e300 = no aperture
+    track_sigma: bool  # transport the beam matrices
+    want_emittance: bool  # emittance at every BPM (needs track_sigma)
+    want_snap: bool  # record every macroparticle's energy at every quadrupole
+
+
+def empty_bpm_out(n_bpms: int) -> BpmOut:
+    return BpmOut(*(np.zeros(n_bpms) for _ in range(5)))
+
+
+@njit(cache=True, nogil=True)
 def projected_emittance(weight, energy, u, up, sig):
     """Normalized projected emittance [m rad] of the weighted set (centroids + beam matrices).
 
@@ -77,52 +168,60 @@ def projected_emittance(weight, energy, u, up, sig):
     return math.sqrt(det)
 
 
-@njit(cache=True, fastmath=False)
-def track(atype, apre, aidx, final_drift, struct_length,
-          quad_strength, quad_dx, quad_dy, corr_x, corr_y,
-          struct_factor, struct_dx, struct_dy, rf_gain, beam_loss, wake_c,
-          bpm_dx, bpm_dy, aperture, mslice, n_slices,
-          energy, x, xp, y, yp, sigx, sigy, weight,
-          start, track_sigma, want_emittance,
-          bpm_x, bpm_y, bpm_trans, bpm_ex, bpm_ey, quad_energy_snap, want_snap):
-    """Track the bunch state in place from action `start` to the line end.
+@njit(cache=True, nogil=True)
+def track(lat, err, lon, kicks, b, out, opt, quad_energy_snap):
+    """Track the BeamState `b` in place from action opt.start to the line end.
 
-    The lattice is compiled into thin actions (structure centre, quadrupole,
-    BPM), each preceded by the drift `apre` from the previous action; a
-    structure's own length is split around its centre (struct_length is used
-    for the wake). quad_strength[q] = k1l * E_design * chain scale [eV/m];
-    corr_x/y[q] = theta * E_design [eV]. rf_gain[i], beam_loss[i]: energy
-    gain [eV] of slice i per structure from RF and loading; structure k gains
-    struct_factor[k] * rf_gain - beam_loss. wake_c[i, j] = e q_j W_T(z_j - z_i)
-    / (nominal charge fraction of slice j) [V/m^2], so the kick sums the
-    surviving charge-weighted offsets. bpm_* outputs are written only for BPMs
-    at or after `start`. Returns the number of macroparticles lost.
+    BPM outputs are written only for BPMs at or after the start.
+    quad_energy_snap[q, m] receives the energy of macroparticle m at
+    quadrupole q when opt.want_snap. Returns the number of macroparticles lost.
     """
+    # Each action is one pass over the bunch; the drift before it is written
+    # once, in that pass. (A helper function taking the arrays was 5x slower:
+    # numba reference-counts array arguments on every call.)
+    atype, apre, aidx, alen = lat.action_type, lat.action_pre, lat.action_index, lat.action_length
+    energy, x, xp, y, yp, sigx, sigy, weight = b
+    quad_strength, struct_factor, rf_gain, beam_loss, wake, mslice, n_slices = lon
+    aperture, ts = opt.aperture, opt.track_sigma
     n_macro = energy.size
     sy = np.zeros(n_slices)
     sx = np.zeros(n_slices)
     ky = np.zeros(n_slices)
     kx = np.zeros(n_slices)
     lost = 0
-    for e in range(start, atype.size):
-        t = atype[e]
-        L = apre[e]
+    n_actions = atype.size
+    for e in range(opt.start, n_actions + 1):
+        if e < n_actions:
+            t = atype[e]
+            L = apre[e]
+            k = aidx[e]  # index of the structure, quadrupole or BPM
+        else:  # after the last action: the drift to the line end
+            t = DRIFT
+            L = lat.final_drift
+            k = 0
+            if L == 0.0:
+                break
         if t == STRUCTURE:
-            k = aidx[e]
-            dxs = struct_dx[k]
-            dys = struct_dy[k]
             for i in range(n_slices):
                 sx[i] = 0.0
                 sy[i] = 0.0
-            for m in range(n_macro):
-                x[m] += L * xp[m]
-                y[m] += L * yp[m]
-                if track_sigma:
-                    _drift_sigma(sigx, m, L)
-                    _drift_sigma(sigy, m, L)
+        wsum = 0.0
+        mx = 0.0
+        my = 0.0
+        # one pass over the bunch: the drift to the action, then the action's first step
+        for m in range(n_macro):
+            x[m] += L * xp[m]
+            y[m] += L * yp[m]
+            if ts:
+                sigx[m, 0] += L * (2.0 * sigx[m, 1] + L * sigx[m, 2])
+                sigx[m, 1] += L * sigx[m, 2]
+                sigy[m, 0] += L * (2.0 * sigy[m, 1] + L * sigy[m, 2])
+                sigy[m, 1] += L * sigy[m, 2]
+            if t == STRUCTURE:
+                # offsets w.r.t. the structure feed the wake; outside the iris the charge is lost
                 if weight[m] > 0.0:
-                    ox = x[m] - dxs
-                    oy = y[m] - dys
+                    ox = x[m] - err.struct_dx[k]
+                    oy = y[m] - err.struct_dy[k]
                     if abs(ox) > aperture or abs(oy) > aperture:
                         weight[m] = 0.0
                         lost += 1
@@ -130,21 +229,41 @@ def track(atype, apre, aidx, final_drift, struct_length,
                         i = mslice[m]
                         sx[i] += weight[m] * ox
                         sy[i] += weight[m] * oy
-            ls = struct_length[k]
+            elif t == QUADRUPOLE:
+                inv_e = 1.0 / energy[m]
+                kk = quad_strength[k] * inv_e
+                xp[m] += -kk * (x[m] - err.quad_dx[k]) + kicks.x[k] * inv_e
+                yp[m] += kk * (y[m] - err.quad_dy[k]) + kicks.y[k] * inv_e
+                if ts:
+                    # thin lens: x focused by +kk, y by -kk
+                    sigx[m, 2] += -2.0 * kk * sigx[m, 1] + kk * kk * sigx[m, 0]
+                    sigx[m, 1] += -kk * sigx[m, 0]
+                    sigy[m, 2] += 2.0 * kk * sigy[m, 1] + kk * kk * sigy[m, 0]
+                    sigy[m, 1] += kk * sigy[m, 0]
+                if opt.want_snap:
+                    quad_energy_snap[k, m] = energy[m]
+            elif t == BPM:
+                w = weight[m]
+                if w > 0.0:  # a lost macroparticle's coordinates may have run off to inf
+                    wsum += w
+                    mx += w * x[m]
+                    my += w * y[m]
+        if t == STRUCTURE:
+            length = alen[e]
             for i in range(n_slices):
                 vx = 0.0
                 vy = 0.0
-                for j in range(i):
-                    c = wake_c[i, j]
+                for j in range(i + 1):
+                    c = wake[i, j]
                     vx += c * sx[j]
                     vy += c * sy[j]
-                kx[i] = ls * vx
-                ky[i] = ls * vy
+                kx[i] = length * vx
+                ky[i] = length * vy
             f = struct_factor[k]
             for m in range(n_macro):
                 i = mslice[m]
                 e_old = energy[m]
-                e_new = e_old + f * rf_gain[i] - beam_loss[i]
+                e_new = e_old + (f * rf_gain[i] - beam_loss[i]) * length
                 if e_new <= 0.0:
                     if weight[m] > 0.0:
                         weight[m] = 0.0
@@ -155,77 +274,28 @@ def track(atype, apre, aidx, final_drift, struct_length,
                 energy[m] = e_new
                 xp[m] = xp[m] * r + kx[i] * inv
                 yp[m] = yp[m] * r + ky[i] * inv
-                if track_sigma:
+                if ts:
                     # dipole kicks leave the beam matrix alone; damping scales the angle terms
                     sigx[m, 1] *= r
                     sigx[m, 2] *= r * r
                     sigy[m, 1] *= r
                     sigy[m, 2] *= r * r
-        elif t == QUADRUPOLE:
-            q = aidx[e]
-            ks = quad_strength[q]
-            dxq = quad_dx[q]
-            dyq = quad_dy[q]
-            cx = corr_x[q]
-            cy = corr_y[q]
-            for m in range(n_macro):
-                x[m] += L * xp[m]
-                y[m] += L * yp[m]
-                inv_e = 1.0 / energy[m]
-                kk = ks * inv_e
-                xp[m] += -kk * (x[m] - dxq) + cx * inv_e
-                yp[m] += kk * (y[m] - dyq) + cy * inv_e
-                if track_sigma:
-                    _drift_sigma(sigx, m, L)
-                    _drift_sigma(sigy, m, L)
-                    # thin lens: x focused by +kk, y by -kk
-                    sigx[m, 2] += -2.0 * kk * sigx[m, 1] + kk * kk * sigx[m, 0]
-                    sigx[m, 1] += -kk * sigx[m, 0]
-                    sigy[m, 2] += 2.0 * kk * sigy[m, 1] + kk * kk * sigy[m, 0]
-                    sigy[m, 1] += kk * sigy[m, 0]
-            if want_snap:
-                for m in range(n_macro):
-                    quad_energy_snap[q, m] = energy[m]
-        else:  # BPM
-            b = aidx[e]
-            wsum = 0.0
-            mx = 0.0
-            my = 0.0
-            for m in range(n_macro):
-                x[m] += L * xp[m]
-                y[m] += L * yp[m]
-                if track_sigma:
-                    _drift_sigma(sigx, m, L)
-                    _drift_sigma(sigy, m, L)
-                w = weight[m]
-                if w > 0.0:  # a lost macroparticle's coordinates may have run off to inf
-                    wsum += w
-                    mx += w * x[m]
-                    my += w * y[m]
-            bpm_trans[b] = wsum
+        elif t == BPM:
+            out.transmission[k] = wsum
             if wsum > 0.0:
-                bpm_x[b] = mx / wsum - bpm_dx[b]
-                bpm_y[b] = my / wsum - bpm_dy[b]
+                out.x[k] = mx / wsum - err.bpm_dx[k]
+                out.y[k] = my / wsum - err.bpm_dy[k]
             else:
-                bpm_x[b] = np.nan
-                bpm_y[b] = np.nan
-            if want_emittance:
-                bpm_ex[b] = projected_emittance(weight, energy, x, xp, sigx)
-                bpm_ey[b] = projected_emittance(weight, energy, y, yp, sigy)
-    if final_drift != 0.0:
-        for m in range(n_macro):
-            x[m] += final_drift * xp[m]
-            y[m] += final_drift * yp[m]
-            if track_sigma:
-                _drift_sigma(sigx, m, final_drift)
-                _drift_sigma(sigy, m, final_drift)
+                out.x[k] = np.nan
+                out.y[k] = np.nan
+            if opt.want_emittance:
+                out.emittance_x[k] = projected_emittance(weight, energy, x, xp, sigx)
+                out.emittance_y[k] = projected_emittance(weight, energy, y, yp, sigy)
     return lost
 
 
-@njit(cache=True)
-def corrector_responses(atype, apre, aidx, final_drift, struct_length, quad_action, quad_strength,
-                        quad_energy_design, struct_factor, rf_gain, beam_loss, wake_c,
-                        mslice, macro_weight, n_slices, quad_energy_snap, n_bpms,
+@njit(cache=True, nogil=True)
+def corrector_responses(lat, lon, quad_action, quad_energy_design, macro_weight, quad_energy_snap,
                         resp_x, resp_y, final_x, final_y):
     """Exact linear response of BPM centroids and final macroparticle centroids
     to a unit (1 rad at design energy) kick of every corrector, both planes.
@@ -237,43 +307,34 @@ def corrector_responses(atype, apre, aidx, final_drift, struct_length, quad_acti
     final_x/y[q, m, 0:2] (u, u') per rad.
     """
     n_quads = quad_action.size
-    n_macro = mslice.size
+    n_macro = lon.mslice.size
+    n_bpms = resp_x.shape[0]
     zq = np.zeros(n_quads)
-    zs = np.zeros(struct_factor.size)
+    zs = np.zeros(lon.struct_factor.size)
     zb = np.zeros(n_bpms)
+    err = Errors(zq, zq, zs, zs, zb, zb)
     dummy_sig = np.zeros((n_macro, 3))
-    bx = np.zeros(n_bpms)
-    by = np.zeros(n_bpms)
-    bt = np.zeros(n_bpms)
-    be = np.zeros(n_bpms)
+    out = BpmOut(np.zeros(n_bpms), np.zeros(n_bpms), np.zeros(n_bpms), zb, zb)
     snap = np.zeros((1, 1))
     cx = np.zeros(n_quads)
     cy = np.zeros(n_quads)
     for q in range(n_quads):
-        energy = quad_energy_snap[q].copy()
-        x = np.zeros(n_macro)
-        xp = np.zeros(n_macro)
-        y = np.zeros(n_macro)
-        yp = np.zeros(n_macro)
-        w = macro_weight.copy()
+        b = BeamState(quad_energy_snap[q].copy(), np.zeros(n_macro), np.zeros(n_macro), np.zeros(n_macro),
+                      np.zeros(n_macro), dummy_sig, dummy_sig, macro_weight.copy())
         cx[:] = 0.0
         cy[:] = 0.0
         cx[q] = quad_energy_design[q]
         cy[q] = quad_energy_design[q]
-        for b in range(n_bpms):
-            bx[b] = 0.0
-            by[b] = 0.0
+        for j in range(n_bpms):
+            out.x[j] = 0.0
+            out.y[j] = 0.0
         # no aperture: the response is the derivative; losses are not linear
-        track(atype, apre, aidx, final_drift, struct_length, quad_strength, zq, zq, cx, cy,
-              struct_factor, zs, zs, rf_gain, beam_loss, wake_c,
-              zb, zb, 1e300, mslice, n_slices,
-              energy, x, xp, y, yp, dummy_sig, dummy_sig, w,
-              quad_action[q], False, False, bx, by, bt, be, be, snap, False)
-        for b in range(n_bpms):
-            resp_x[b, q] = bx[b]
-            resp_y[b, q] = by[b]
+        track(lat, err, lon, Kicks(cx, cy), b, out, TrackOptions(quad_action[q], 1e300, False, False, False), snap)
+        for j in range(n_bpms):
+            resp_x[j, q] = out.x[j]
+            resp_y[j, q] = out.y[j]
         for m in range(n_macro):
-            final_x[q, m, 0] = x[m]
-            final_x[q, m, 1] = xp[m]
-            final_y[q, m, 0] = y[m]
-            final_y[q, m, 1] = yp[m]
+            final_x[q, m, 0] = b.x[m]
+            final_x[q, m, 1] = b.xp[m]
+            final_y[q, m, 0] = b.y[m]
+            final_y[q, m, 1] = b.yp[m]

@@ -7,8 +7,9 @@ structures with interconnect drifts around them, and a BPM sits at the
 downstream end of every `bpm_every_girders`-th girder. n starts at
 `first_half_cell_girders` and grows as round(n0 sqrt(E/E0)) in whole girders.
 Quadrupoles are set for `phase_advance` per cell at their design energy;
-where n grows, four quadrupoles around the step are re-matched (thin-lens,
-Newton) so the periodic Twiss of the old sector is carried into the new one.
+where n grows, six quadrupoles around the step are re-matched (thin-lens,
+damped least squares, scipy) so the periodic Twiss of the old sector is
+carried into the new one.
 
 The lattice compiles into flat arrays (xtrack-style) that one tracking
 kernel walks: element type, length, s at exit, and an index into the
@@ -21,13 +22,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from scipy.optimize import least_squares
+
+from . import transport as tr
 from .beam import SlicedBunch, make_bunch
 from .config import MachineConfig
+from .constants import BPM, C_LIGHT, D_CHAIN, DRIFT, ELEMENT_NAMES, F_CHAIN, QUADRUPOLE, STRUCTURE  # noqa: F401
+from .kernels import LatticeArrays
 from .wakes import longitudinal_loss
-
-DRIFT, STRUCTURE, QUADRUPOLE, BPM = 0, 1, 2, 3
-ELEMENT_NAMES = {DRIFT: "drift", STRUCTURE: "structure", QUADRUPOLE: "quadrupole", BPM: "bpm"}
-F_CHAIN, D_CHAIN = 0, 1
 
 
 @dataclass
@@ -71,12 +73,14 @@ class Lattice:
     def n_bpms(self) -> int:
         return len(self.bpm_s)
 
-    def compiled(self) -> "CompiledLattice":
-        """Thin-action form for the kernel (cached): every structure centre,
-        quadrupole and BPM is an action preceded by the drift from the last one."""
-        if getattr(self, "_compiled", None) is None:
-            self._compiled = compile_actions(self)
-        return self._compiled
+    def compiled(self, wake_kicks: int = 1) -> "CompiledLattice":
+        """Thin-action form for the kernel (cached per `wake_kicks`): every
+        structure piece centre, quadrupole and BPM is an action preceded by
+        the drift from the last one; a structure is `wake_kicks` pieces."""
+        cache = self.__dict__.setdefault("_compiled", {})
+        if wake_kicks not in cache:
+            cache[wake_kicks] = compile_actions(self, wake_kicks)
+        return cache[wake_kicks]
 
     def cells_before(self, s: float) -> float:
         """Number of FODO cells (two quadrupoles each) with a quadrupole before s."""
@@ -85,38 +89,51 @@ class Lattice:
 
 @dataclass
 class CompiledLattice:
-    action_type: np.ndarray  # int8: STRUCTURE, QUADRUPOLE or BPM
-    action_pre: np.ndarray  # drift before the action [m]
-    action_index: np.ndarray  # into the per-type table
-    final_drift: float  # from the last action to the line end [m]
+    arrays: LatticeArrays  # what the kernel walks
     quad_action: np.ndarray  # action index of every quadrupole
     bpm_action: np.ndarray  # action index of every BPM
 
+    def upto(self, stop: int) -> LatticeArrays:
+        """The first `stop` actions (views, no copies) with no final drift."""
+        a = self.arrays
+        return LatticeArrays(a.action_type[:stop], a.action_pre[:stop], a.action_index[:stop],
+                             a.action_length[:stop], 0.0)
 
-def compile_actions(lat: "Lattice") -> CompiledLattice:
-    types, pre, idx = [], [], []
+
+def compile_actions(lat: "Lattice", wake_kicks: int = 1) -> CompiledLattice:
+    """Drifts merge into the `action_pre` of the next thin action; a structure
+    of length L becomes `wake_kicks` pieces of L / wake_kicks, each acting at
+    its centre (one energy gain and one transverse wake kick per piece)."""
+    if int(wake_kicks) < 1:
+        raise ValueError("wake_kicks must be >= 1")
+    n = int(wake_kicks)
+    types, pre, idx, length = [], [], [], []
     pending = 0.0
     for t, L, i in zip(lat.element_type, lat.element_length, lat.element_index):
         if t == DRIFT:
             pending += L
         elif t == STRUCTURE:
-            types.append(STRUCTURE)
-            pre.append(pending + 0.5 * L)
-            idx.append(i)
-            pending = 0.5 * L
+            piece = L / n
+            for _ in range(n):
+                types.append(STRUCTURE)
+                pre.append(pending + 0.5 * piece)
+                idx.append(i)
+                length.append(piece)
+                pending = 0.5 * piece
         else:
             types.append(int(t))
             pre.append(pending + L)
             idx.append(i)
+            length.append(0.0)
             pending = 0.0
     types = np.array(types, dtype=np.int8)
-    return CompiledLattice(types, np.array(pre), np.array(idx, dtype=np.int64), float(pending),
-                           np.flatnonzero(types == QUADRUPOLE).astype(np.int64),
+    arrays = LatticeArrays(types, np.array(pre), np.array(idx, dtype=np.int64), np.array(length), float(pending))
+    return CompiledLattice(arrays, np.flatnonzero(types == QUADRUPOLE).astype(np.int64),
                            np.flatnonzero(types == BPM).astype(np.int64))
 
 
 def rf_wavenumber(cfg: MachineConfig) -> float:
-    return 2.0 * math.pi * cfg.rf_frequency / 299792458.0
+    return 2.0 * math.pi * cfg.rf_frequency / C_LIGHT
 
 
 def slice_energy_gain(cfg: MachineConfig, bunch: SlicedBunch, population: float,
@@ -140,63 +157,10 @@ def _thin_fodo_k(half_cell: float, mu_deg: float) -> float:
     return 2.0 * math.sin(math.radians(mu_deg) / 2.0) / half_cell
 
 
-def _drift(L):
-    return np.array([[1.0, L], [0.0, 1.0]])
-
-
-def _kick(k):
-    return np.array([[1.0, 0.0], [-k, 1.0]])
-
-
-def _periodic_twiss(m: np.ndarray) -> tuple[float, float]:
-    cos_mu = 0.5 * (m[0, 0] + m[1, 1])
-    if abs(cos_mu) >= 1.0:
-        raise ValueError("unstable cell")
-    sin_mu = math.copysign(math.sqrt(1.0 - cos_mu ** 2), m[0, 1])
-    return m[0, 1] / sin_mu, (m[0, 0] - m[1, 1]) / (2.0 * sin_mu)
-
-
-def _transport_twiss(beta, alpha, m):
-    gamma = (1.0 + alpha ** 2) / beta
-    b = m[0, 0] ** 2 * beta - 2 * m[0, 0] * m[0, 1] * alpha + m[0, 1] ** 2 * gamma
-    a = (-m[0, 0] * m[1, 0] * beta + (m[0, 0] * m[1, 1] + m[0, 1] * m[1, 0]) * alpha
-         - m[0, 1] * m[1, 1] * gamma)
-    return b, a
-
-
-def _symplectic(m: np.ndarray) -> np.ndarray:
-    """Scale out adiabatic damping (det = E_in/E_out) so Twiss transport applies."""
-    return m / math.sqrt(abs(np.linalg.det(m)))
-
-
-def _segment_matrices(etype, elen, design_gain, e_inj):
-    """Design-particle 2x2 maps between consecutive quadrupole kicks.
-
-    seg[0] runs from the line entrance to the first kick, seg[j] (j >= 1)
-    from kick j-1 to kick j, seg[-1] from the last kick to the line end;
-    drifts and structures (with damping) are plane independent.
-    """
-    segs = []
-    m = np.eye(2)
-    energy = e_inj
-    for t, L in zip(etype, elen):
-        if t == DRIFT and L != 0.0:
-            m = _drift(L) @ m
-        elif t == STRUCTURE:
-            e_new = energy + design_gain
-            m = _drift(L / 2) @ np.diag([1.0, energy / e_new]) @ _drift(L / 2) @ m
-            energy = e_new
-        elif t == QUADRUPOLE:
-            segs.append(_symplectic(m))
-            m = np.eye(2)
-    segs.append(_symplectic(m))
-    return segs
-
-
 def _cell_twiss(segs, k1l, j, sign):
     """Periodic Twiss just before kick j of the cell kick j .. kick j+2 (plane sign +-1)."""
-    m = segs[j + 2] @ _kick(sign * k1l[j + 1]) @ segs[j + 1] @ _kick(sign * k1l[j])
-    return _periodic_twiss(m)
+    m = segs[j + 2] @ tr.thin_kick(sign * k1l[j + 1]) @ segs[j + 1] @ tr.thin_kick(sign * k1l[j])
+    return tr.periodic_twiss(m)
 
 
 def _match_transition(segs: list[np.ndarray], strengths0: np.ndarray, start: list[tuple],
@@ -206,9 +170,11 @@ def _match_transition(segs: list[np.ndarray], strengths0: np.ndarray, start: lis
     segs: the n+1 symplectic segment maps start->Q1, Q1->Q2, ..., Qn->target.
     strengths0: nominal 1/f of Q1..Qn (x-plane sign convention).
     start/target: [(beta, alpha) x, (beta, alpha) y].
-    Levenberg-Marquardt on the 4 Twiss conditions plus a weak pull towards
-    the nominal strengths, which picks the gentlest of the many solutions.
-    Returns None if the Twiss conditions cannot be met to 1e-7.
+    Damped least squares (scipy, Levenberg-Marquardt) on the 4 Twiss
+    conditions plus a weak pull towards the nominal strengths, which picks
+    the gentlest of the many solutions; then minimum-norm Gauss-Newton steps
+    on the Twiss conditions alone remove the pull's bias. Returns None if the
+    Twiss conditions cannot be met to 1e-9.
     """
     n = len(strengths0)
     k_nom = strengths0.astype(float)
@@ -220,39 +186,16 @@ def _match_transition(segs: list[np.ndarray], strengths0: np.ndarray, start: lis
             b, a = start[plane]
             m = segs[0]
             for i, kq in enumerate(ks):
-                m = segs[i + 1] @ _kick(sgn * kq) @ m
-            b1, a1 = _transport_twiss(b, a, m)
+                m = segs[i + 1] @ tr.thin_kick(sgn * kq) @ m
+            b1, a1 = tr.transport_twiss(b, a, m)
             out += [(b1 - target[plane][0]) / target[plane][0], a1 - target[plane][1]]
         return np.array(out)
 
     def residual(ks):
         return np.concatenate([twiss_residual(ks), reg * (ks - k_nom) / np.abs(k_nom)])
 
-    ks = k_nom.copy()
-    lam = 1e-3
-    r = residual(ks)
-    for _ in range(100):
-        cost = float(r @ r)
-        jac = np.empty((r.size, n))
-        for j in range(n):
-            dk = 1e-7 * abs(k_nom[j])
-            kp = ks.copy()
-            kp[j] += dk
-            jac[:, j] = (residual(kp) - r) / dk
-        jtj = jac.T @ jac
-        step = np.linalg.solve(jtj + lam * np.diag(np.diag(jtj)), -jac.T @ r)
-        trial = ks + step
-        rt = residual(trial)
-        if rt @ rt < cost:
-            converged = cost - float(rt @ rt) < 1e-20
-            ks, r, lam = trial, rt, max(lam / 3.0, 1e-12)
-            if converged:
-                break
-        else:
-            lam *= 4.0
-            if lam > 1e12:
-                break
-    # polish without the pull: minimum-norm Gauss-Newton steps on the Twiss conditions
+    ks = least_squares(residual, k_nom, method="lm", x_scale=np.abs(k_nom), xtol=1e-15, ftol=1e-15,
+                       gtol=1e-15, max_nfev=2000).x
     for _ in range(20):
         rt = twiss_residual(ks)
         if np.max(np.abs(rt)) < 1e-12:
@@ -334,14 +277,14 @@ def build_lattice(cfg: MachineConfig, bunch: SlicedBunch | None = None) -> Latti
         if quad_half[i] != quad_half[i - 1]:
             k1l[i] = sign[i] * _thin_fodo_k(0.5 * (quad_half[i] + quad_half[i - 1]), cfg.phase_advance)
 
-    segs = _segment_matrices(etype, elen, design_gain, cfg.injection_energy)
+    segs = tr.segment_matrices(etype, elen, design_gain, cfg.injection_energy)
     if cfg.match_transitions:
         k1l = _match_all_transitions(k1l, quad_half, segs)
     # initial Twiss: periodic solution of the first cell, carried back to the entrance
     twiss0 = np.zeros((2, 2))
     for plane, sg in ((0, 1.0), (1, -1.0)):
         b, a = _cell_twiss(segs, k1l, 0, sg)
-        twiss0[plane] = _transport_twiss(b, a, np.linalg.inv(segs[0]))
+        twiss0[plane] = tr.transport_twiss(b, a, np.linalg.inv(segs[0]))
 
     quad_rows = np.flatnonzero(etype == QUADRUPOLE)
     struct_rows = np.flatnonzero(etype == STRUCTURE)
@@ -383,10 +326,10 @@ def _match_all_transitions(k1l, quad_half, segs, n_match=6):
         for sg in (1.0, -1.0):  # x, y
             m = np.eye(2)
             for j in range(first):  # kick 0 .. kick first-1, with the segments between
-                m = _kick(sg * k1l[j]) @ m
+                m = tr.thin_kick(sg * k1l[j]) @ m
                 if j < first - 1:
                     m = segs[j + 1] @ m
-            start.append(_transport_twiss(*_cell_twiss(segs, k1l, 0, sg), m))
+            start.append(tr.transport_twiss(*_cell_twiss(segs, k1l, 0, sg), m))
             target.append(_cell_twiss(segs, k1l, first + n_match, sg))
         ks = _match_transition(segs[first:first + n_match + 1], k1l[first:first + n_match], start, target)
         if ks is not None:

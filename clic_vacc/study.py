@@ -109,7 +109,7 @@ def run_task(task: Task | dict) -> dict:
 
 def _final_emittance(machine, fin):
     from . import kernels
-    return _nan_to_none(kernels.projected_emittance(fin["weight"], fin["energy"], fin["y"], fin["yp"], fin["sigy"]))
+    return _nan_to_none(kernels.projected_emittance(fin.weight, fin.energy, fin.y, fin.yp, fin.sigy))
 
 
 def _nan_to_none(v):

@@ -18,10 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .beam import ELEMENTARY_CHARGE
-
-Z0 = 376.730313668  # ohm, impedance of free space
-C_LIGHT = 299792458.0  # m/s
+from .constants import C_LIGHT, ELEMENTARY_CHARGE, Z0
 
 
 def bane_s0(a: float, g: float, L: float) -> float:

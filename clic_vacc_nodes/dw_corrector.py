@@ -45,32 +45,6 @@ EXIT_OK, EXIT_ERROR, EXIT_PARAMS, EXIT_TIMEOUT = 0, 1, 2, 3
 
 # Descriptions and ranges of the CorrectionSettings fields (the dataclass
 # gives names, types and defaults; a field missing here still gets declared).
-FIELD_DOCS: dict[str, tuple[str, tuple | None]] = {
-    "method": ("correction method: one-to-one, DFS, DFS-quad, WFS, MW, MW+DF, DW", None),
-    "response": ("'measured' (kick each corrector +-dtheta, central difference) or 'model' (wake-free design optics)", None),
-    "planes": ("planes to correct: x, y or xy", None),
-    "window_correctors": ("correctors per window (seed: 18 quadrupoles = 9 cells)", (1, 100000)),
-    "window_bpms": ("BPMs per window downstream of its first corrector (seed: 50)", (1, 100000)),
-    "bpms_cover_window": ("extend the window's BPMs at least to the quadrupole after its last corrector", None),
-    "overlap": ("correctors shared by successive windows (seed: 9)", (0, 100000)),
-    "weight_abs": ("weight of the trajectory term |u0 + R0 theta|^2", (0.0, 1.0e12)),
-    "weight_diff": ("weight of each difference term (seed: ~100)", (0.0, 1.0e12)),
-    "weight_wake": ("MW+DF: weight of the wakefield term", (0.0, 1.0e12)),
-    "weight_disp": ("MW+DF: weight of the dispersion term", (0.0, 1.0e12)),
-    "delta": ("test-beam relative energy offset / chain detuning [1]", (0.0, 0.1)),
-    "charge_ratio": ("test-beam charge / nominal charge (seed: 0.1)", (0.0, 1.0)),
-    "dtheta": ("response-measurement kick [rad]", (0.0, 1.0e-3)),
-    "pulses": ("pulses averaged per reading", (1, 100000)),
-    "svd_cut": ("singular values below svd_cut * s_max are dropped", (0.0, 1.0)),
-    "tikhonov": ("ridge term relative to s_max^2", (0.0, 1.0e6)),
-    "gain": ("fraction of the computed kick change applied, (0, 1]", (0.0, 1.0)),
-    "iterations": ("iterations per window", (1, 1000)),
-    "passes": ("sweeps over the whole line", (1, 1000)),
-    "s_start": ("first corrector position to correct [m]", None),
-    "s_stop": ("correct correctors before this position [m] (inf = to the end)", None),
-    "schedule": ("YAML list of {until_s: <m>, method/weight_*/iterations/gain: ...} overrides along the line; "
-                 "'[]' = none", None),
-}
 NODE_PARAMS: dict[str, tuple[Any, str, tuple | None]] = {
     "timeout_s": (10.0, "longest wait for the machine (layout, readback, state change, pulses) [s]", (0.1, 3600.0)),
     "linger_s": (2.0, "keep the node (and its latched summary) alive this long after the end [s]", (0.0, 600.0)),
@@ -78,20 +52,20 @@ NODE_PARAMS: dict[str, tuple[Any, str, tuple | None]] = {
 
 
 def _settings_fields():
-    from clic_vacc.correction import CorrectionSettings
+    """(name, default, text, range) of every CorrectionSettings field, from its
+    metadata (clic_vacc.correction is the one home of docs and ranges)."""
+    from clic_vacc.correction import setting_docs
 
     out = []
-    for f in dataclasses.fields(CorrectionSettings):
-        if f.default is not dataclasses.MISSING:
-            default = f.default
-        elif f.default_factory is not dataclasses.MISSING:
-            default = f.default_factory()
-        else:
-            continue
+    for d in setting_docs():
+        default = d["default"]
         if isinstance(default, (list, dict)):
             default = yaml.safe_dump(default, default_flow_style=True).strip()  # YAML string
-        text, rng = FIELD_DOCS.get(f.name, ("see clic_vacc.correction.CorrectionSettings", None))
-        out.append((f.name, default, text, rng))
+        text = d["doc"] + (f" [{d['unit']}]" if d["unit"] and d["unit"] != "1" else "")
+        if d["choices"]:
+            text += f" (one of {', '.join(d['choices'])})"
+        rng = None if d["range"] is None else d["range"][:2]
+        out.append((d["name"], default, text, rng))
     return out
 
 

@@ -82,14 +82,9 @@ def usage() -> str:
 
 def resolve_machine_file(machine: str) -> str:
     """Path of a machine YAML: an existing file or a shipped name ('A', ...)."""
-    from clic_vacc.config import MACHINE_DIR, ConfigError, available_machines
+    from clic_vacc.config import resolve_machine_file as resolve
 
-    if os.path.isfile(machine):
-        return machine
-    path = os.path.join(MACHINE_DIR, f"{machine}.yaml")
-    if not os.path.isfile(path):
-        raise ConfigError(f"no machine config named {machine!r} (neither a file nor one of {available_machines()})")
-    return path
+    return resolve(machine)
 
 
 @dataclass

@@ -57,3 +57,28 @@ def test_overrides_are_validated_too():
 def test_unknown_machine_name():
     with pytest.raises(ConfigError, match="Z"):
         load_machine_config("Z")
+
+
+def test_dw_corrector_params_file_matches_the_correction_settings(repo_root):
+    """config/dw_corrector.yaml lists every CorrectionSettings field with its
+    default (correction.py is the one home of names, defaults and ranges)."""
+    import math
+
+    import yaml
+
+    from clic_vacc.correction import setting_docs
+
+    doc = yaml.safe_load((repo_root / "config" / "dw_corrector.yaml").read_text())
+    params = doc["dw_corrector"]["ros__parameters"]
+    for d in setting_docs():
+        assert d["name"] in params, f"{d['name']} missing from config/dw_corrector.yaml"
+        value, default = params[d["name"]], d["default"]
+        if isinstance(default, list):
+            assert yaml.safe_load(value) == default, d["name"]
+        elif isinstance(default, float):
+            assert isinstance(value, float) and (value == default or (math.isinf(value) and math.isinf(default))), \
+                f"{d['name']}: {value!r} in the file, {default!r} in CorrectionSettings"
+        else:
+            assert value == default, f"{d['name']}: {value!r} in the file, {default!r} in CorrectionSettings"
+    extra = set(params) - {d["name"] for d in setting_docs()} - {"timeout_s", "linger_s"}
+    assert not extra, f"unknown parameters in config/dw_corrector.yaml: {sorted(extra)}"

@@ -61,4 +61,4 @@ def test_flat_arrays_are_consistent(lat_a):
     assert np.all(lat.quad_chain[::2] == 0) and np.all(lat.quad_chain[1::2] == 1)
     assert np.all(np.sign(lat.quad_k1l) == np.where(lat.quad_chain == 0, 1, -1))
     cl = lat.compiled()
-    assert cl.action_pre.sum() + cl.final_drift == pytest.approx(lat.length, rel=1e-12)
+    assert cl.arrays.action_pre.sum() + cl.arrays.final_drift == pytest.approx(lat.length, rel=1e-12)

@@ -29,12 +29,13 @@ def test_thin_lens_fodo_phase_advance_and_beta_from_tracking():
     cfg = load_machine_config("A")
     lat = build_lattice(cfg)
     cl = lat.compiled()
+    a = cl.arrays
     q0, q2 = cl.quad_action[0], cl.quad_action[2]
-    types = cl.action_type[q0:q2].copy()
-    pre = cl.action_pre[q0:q2].copy()
+    pre = a.action_pre[q0:q2].copy()
     pre[0] = 0.0  # start just before the first kick
-    idx = cl.action_index[q0:q2].copy()
-    final = cl.action_pre[q2]  # end just before the third kick: one period
+    # end just before the third kick: one period
+    cell = kernels.LatticeArrays(a.action_type[q0:q2].copy(), pre, a.action_index[q0:q2].copy(),
+                                 a.action_length[q0:q2].copy(), float(a.action_pre[q2]))
     energy0 = 9e9
     strength = lat.quad_k1l * energy0  # constant energy: normalized strength exactly k1l
     n = 2
@@ -43,10 +44,11 @@ def test_thin_lens_fodo_phase_advance_and_beta_from_tracking():
     y = x.copy(); yp = xp.copy()
     sig = np.zeros((n, 3))
     z2 = np.zeros(lat.n_quads); zs = np.zeros(lat.n_structures); zb = np.zeros(lat.n_bpms)
-    kernels.track(types, pre, idx, final, lat.struct_length, strength, z2, z2, z2, z2,
-                  zs, zs, zs, np.zeros(2), np.zeros(2), np.zeros((2, 2)), zb, zb, 1e300,
-                  np.array([0, 1]), 2, e, x, xp, y, yp, sig, sig.copy(), np.ones(n), 0, False, False,
-                  zb.copy(), zb.copy(), zb.copy(), zb.copy(), zb.copy(), np.zeros((1, 1)), False)
+    lon = kernels.Longitudinal(strength, zs, np.zeros(2), np.zeros(2), np.zeros((2, 2)), np.array([0, 1]), 2)
+    beam = kernels.BeamState(e, x, xp, y, yp, sig, sig.copy(), np.ones(n))
+    kernels.track(cell, kernels.Errors(z2, z2, zs, zs, zb, zb), lon, kernels.Kicks(z2, z2), beam,
+                  kernels.empty_bpm_out(lat.n_bpms), kernels.TrackOptions(0, 1e300, False, False, False),
+                  np.zeros((1, 1)))
     L = lat.quad_half_cell[0]
     mu = math.radians(cfg.phase_advance)
     for u, up, name, expect in ((x, xp, "x", 1 + math.sin(mu / 2)), (y, yp, "y", 1 - math.sin(mu / 2))):
@@ -84,13 +86,18 @@ def test_adiabatic_damping_amplitude_scales_as_e_to_minus_quarter():
     # one sample per sector of constant half-cell length (>= 10 cells long)
     sector = np.searchsorted(lat.quad_s, lat.bpm_s) - 1
     half = lat.quad_half_cell[np.clip(sector, 0, lat.n_quads - 1)]
+    phase = m.design_optics().phase_y
     amp, norm, energy = [], [], []
     for h in np.unique(half)[1:]:  # the first sector contains the kick
         sel = half == h
         if sel.sum() < 40:
             continue
-        amp.append(np.max(np.abs(p.bpm_y[sel])))
-        norm.append(np.max(np.abs(p.bpm_y[sel]) / np.sqrt(beta[sel])))
+        # Courant-Snyder amplitude: fit y = sqrt(beta) (a cos phi + b sin phi) over the sector
+        # (the sampled maximum of |y|/sqrt(beta) would depend on where the BPMs fall in phase)
+        basis = np.sqrt(beta[sel])[:, None] * np.stack([np.cos(phase[sel]), np.sin(phase[sel])], 1)
+        ab = np.linalg.lstsq(basis, p.bpm_y[sel], rcond=None)[0]
+        norm.append(np.hypot(*ab))
+        amp.append(np.hypot(*ab) * np.sqrt(np.max(beta[sel])))  # envelope at the beta maximum
         energy.append(np.mean(lat.bpm_energy[sel]))
     le = np.log(energy)
     assert np.polyfit(le, np.log(amp), 1)[0] == pytest.approx(-0.25, abs=0.03)
@@ -111,15 +118,17 @@ def test_two_particle_model_matches_closed_form():
     s_total = 150.0
     kappa = 2 * k / s_total  # growth factor kappa s / 2k reaches 1 at the end
     n_per = int(round(s_total / period))
-    types, pre, idx = [], [], []
+    types, pre, idx, length = [], [], [], []
     n_bpm = 0
     for i in range(n_per):
         types += [STRUCTURE, QUADRUPOLE]
         pre += [period / 2, period / 2]
         idx += [i, 0]
+        length += [period, 0.0]
         if (i + 1) % 10 == 0:
-            types.append(BPM); pre.append(0.0); idx.append(n_bpm); n_bpm += 1
-    types = np.array(types, dtype=np.int8); pre = np.array(pre); idx = np.array(idx, dtype=np.int64)
+            types.append(BPM); pre.append(0.0); idx.append(n_bpm); length.append(0.0); n_bpm += 1
+    line = kernels.LatticeArrays(np.array(types, dtype=np.int8), np.array(pre), np.array(idx, dtype=np.int64),
+                                 np.array(length), 0.0)
     w_head, w_tail = 1e-7, 1.0  # BPMs then read the tail
     wake_c = np.zeros((2, 2)); wake_c[1, 0] = kappa * energy / w_head
     y0 = 1e-6
@@ -127,12 +136,13 @@ def test_two_particle_model_matches_closed_form():
     x = np.zeros(2); xp = np.zeros(2); y = np.full(2, y0); yp = np.zeros(2)
     sig = np.zeros((2, 3))
     zs = np.zeros(n_per); zb = np.zeros(n_bpm)
-    by = np.zeros(n_bpm)
-    kernels.track(types, pre, idx, 0.0, np.full(n_per, period), np.array([-kq * energy]), np.zeros(1),
-                  np.zeros(1), np.zeros(1), np.zeros(1), zs, zs, zs, np.zeros(2), np.zeros(2), wake_c,
-                  zb, zb, 1e300, np.array([0, 1]), 2, e, x, xp, y, yp, sig, sig.copy(),
-                  np.array([w_head, w_tail]), 0, False, False, zb.copy(), by, zb.copy(), zb.copy(),
-                  zb.copy(), np.zeros((1, 1)), False)
+    out = kernels.empty_bpm_out(n_bpm)
+    lon = kernels.Longitudinal(np.array([-kq * energy]), zs, np.zeros(2), np.zeros(2), wake_c, np.array([0, 1]), 2)
+    kernels.track(line, kernels.Errors(np.zeros(1), np.zeros(1), zs, zs, zb, zb), lon,
+                  kernels.Kicks(np.zeros(1), np.zeros(1)), kernels.BeamState(e, x, xp, y, yp, sig, sig.copy(),
+                                                                           np.array([w_head, w_tail])),
+                  out, kernels.TrackOptions(0, 1e300, False, False, False), np.zeros((1, 1)))
+    by = out.y
     s = period * 10 * np.arange(1, n_bpm + 1)
     tail = y0 * (np.cos(k * s) + kappa * s / (2 * k) * np.sin(k * s))
     err = np.max(np.abs(by - tail)) / np.max(np.abs(tail))
@@ -215,7 +225,7 @@ def _final_spread(name, flip=False):
     if flip:
         cfg = cfg.replace(rf_phase=-cfg.rf_phase)
     _, fin = Machine(cfg, seed=None).track_truth()
-    return correlated_energy_spread(fin["energy"], fin["weight"], cfg.n_energies)
+    return correlated_energy_spread(fin.energy, fin.weight, cfg.n_energies)
 
 
 def test_rf_phase_sign_reduces_machine_c_energy_spread():

@@ -1,0 +1,200 @@
+"""The exact linear model of a longitudinal condition, and the one cache of
+everything kept per condition.
+
+For a fixed condition (population, energy offset, chain scaling) energies
+do not depend on the transverse motion and the transverse motion is linear
+in offsets and kicks, so a pulse is base + R theta: the bunch tracked once
+with zero kicks (without aperture: the loss-free solution) and every
+corrector's unit kick tracked as a difference bunch from the corrector on
+(`kernels.corrector_responses`). Beam loss is not linear; the machine
+tracks pulses that could lose beam instead (its linear guard).
+
+`ConditionCache` keeps, per condition, the kernel inputs, the final beam
+matrices and the linear model, under one rule: the least recently used
+condition beyond `max_conditions` is dropped with everything it holds.
+It is thread-safe, and can build linear models on a worker thread so a
+pulse loop never waits for one (the kernels release the GIL): until a
+model is ready, `linear(c, wait=False)` returns None and the caller tracks.
+"""
+from __future__ import annotations
+
+import threading
+from collections import OrderedDict
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import kernels
+from .errors import Misalignment
+from .settings import Condition
+from .tracking import Tracker
+
+
+@dataclass
+class LinearModel:
+    base_x: np.ndarray  # BPM centroids with zero kicks [m] (BPM offsets subtracted)
+    base_y: np.ndarray
+    resp_x: np.ndarray  # (n_bpm, n_quad) [m/rad]
+    resp_y: np.ndarray
+    final_base_x: np.ndarray  # (n_macro, 2) u [m], u' [rad] at the line end
+    final_base_y: np.ndarray
+    final_resp_x: np.ndarray  # (n_quad, n_macro, 2) per rad
+    final_resp_y: np.ndarray
+    final_sigx: np.ndarray  # final beam matrices (independent of kicks)
+    final_sigy: np.ndarray
+    final_energy: np.ndarray
+    weight: np.ndarray
+
+
+def build_linear_model(tracker: Tracker, lon: kernels.Longitudinal, e0: np.ndarray,
+                       mis: Misalignment) -> LinearModel:
+    lat = tracker.lattice
+    zero = np.zeros(lat.n_quads)
+    out, fin, snap = tracker.track(lon, e0, zero, zero, mis, want_snap=True, aperture=1e300)
+    nb, nq, n = lat.n_bpms, lat.n_quads, tracker.n_macro
+    rx, ry = np.zeros((nb, nq)), np.zeros((nb, nq))
+    fx, fy = np.zeros((nq, n, 2)), np.zeros((nq, n, 2))
+    cl = lat.compiled()
+    kernels.corrector_responses(cl.arrays, lon, cl.quad_action, lat.quad_energy, tracker.mweight, snap,
+                                rx, ry, fx, fy)
+    return LinearModel(out.x, out.y, rx, ry, np.stack([fin.x, fin.xp], 1), np.stack([fin.y, fin.yp], 1),
+                       fx, fy, fin.sigx, fin.sigy, fin.energy, fin.weight)
+
+
+@dataclass
+class _Entry:
+    lon: kernels.Longitudinal
+    e0: np.ndarray
+    final_sigma: tuple | None = None
+    linear: LinearModel | None = None
+    building: bool = False
+    done: threading.Event = field(default_factory=threading.Event)
+
+
+class ConditionCache:
+    """Per-condition kernel inputs, final beam matrices and linear models (LRU)."""
+
+    def __init__(self, tracker: Tracker, mis: Misalignment, max_conditions: int = 8,
+                 background: bool = False):
+        self.tracker = tracker
+        self.mis = mis
+        self.max_conditions = int(max_conditions)
+        self.background = bool(background)
+        self._entries: OrderedDict[Condition, _Entry] = OrderedDict()
+        self._lock = threading.Lock()
+        self._wanted: list[Condition] = []  # background build requests, newest last
+        self._worker: threading.Thread | None = None
+        self._wake = threading.Condition(self._lock)
+        self._closed = False
+        self.builds = 0  # linear models built (for tests and benchmarks)
+
+    # -------------------------------------------------------------- entries
+    def _entry(self, c: Condition) -> _Entry:
+        with self._lock:
+            e = self._entries.get(c)
+            if e is not None:
+                self._entries.move_to_end(c)
+                return e
+        lon, e0 = self.tracker.longitudinal(c)  # outside the lock: a few ms
+        with self._lock:
+            e = self._entries.get(c)
+            if e is None:
+                e = _Entry(lon, e0)
+                self._entries[c] = e
+                self._evict_locked()
+            return e
+
+    def _evict_locked(self):
+        while len(self._entries) > self.max_conditions:
+            for key, old in self._entries.items():
+                if not old.building:  # never drop a model while a thread builds it
+                    del self._entries[key]
+                    break
+            else:
+                return
+
+    def longitudinal(self, c: Condition) -> tuple[kernels.Longitudinal, np.ndarray]:
+        e = self._entry(c)
+        return e.lon, e.e0
+
+    def final_sigma(self, c: Condition) -> tuple[np.ndarray, np.ndarray]:
+        """Final beam matrices of every macroparticle (they depend only on the condition)."""
+        e = self._entry(c)
+        if e.linear is not None:
+            return e.linear.final_sigx, e.linear.final_sigy
+        if e.final_sigma is None:
+            zero = np.zeros(self.tracker.lattice.n_quads)
+            _, fin, _ = self.tracker.track(e.lon, e.e0, zero, zero, self.mis, aperture=1e300)
+            e.final_sigma = (fin.sigx, fin.sigy)
+        return e.final_sigma
+
+    def linear(self, c: Condition, wait: bool = True) -> LinearModel | None:
+        """The linear model of c; with wait=False (background mode) None until it is built."""
+        e = self._entry(c)
+        if e.linear is not None:
+            return e.linear
+        if not wait and self.background:
+            self._request(c)
+            return None
+        with self._lock:
+            mine = not e.building
+            if mine:
+                e.building = True
+        if mine:
+            self._build(c, e)
+        else:
+            e.done.wait()
+        return e.linear
+
+    def _build(self, c: Condition, e: _Entry) -> None:
+        try:
+            e.linear = build_linear_model(self.tracker, e.lon, e.e0, self.mis)
+            self.builds += 1
+        finally:
+            with self._lock:
+                e.building = False
+                e.done.set()
+                self._evict_locked()
+
+    # ---------------------------------------------------- background builds
+    def _request(self, c: Condition) -> None:
+        with self._lock:
+            if c in self._wanted:
+                self._wanted.remove(c)
+            self._wanted.append(c)
+            # bounded: only the newest requests are worth building
+            del self._wanted[:-self.max_conditions]
+            if self._worker is None or not self._worker.is_alive():
+                self._worker = threading.Thread(target=self._work, name="linear-model-builder", daemon=True)
+                self._worker.start()
+            self._wake.notify()
+
+    def _work(self) -> None:
+        while True:
+            with self._lock:
+                while not self._wanted and not self._closed:
+                    self._wake.wait()
+                if self._closed:
+                    return
+                c = self._wanted.pop()  # newest first: the condition the machine is in now
+                e = self._entries.get(c)
+                if e is None or e.linear is not None or e.building:
+                    continue
+                e.building = True
+            self._build(c, e)
+
+    def pending(self) -> int:
+        with self._lock:
+            return len(self._wanted) + sum(1 for e in self._entries.values() if e.building)
+
+    def close(self) -> None:
+        with self._lock:
+            self._closed = True
+            self._wake.notify_all()
+        if self._worker is not None:
+            self._worker.join(timeout=10.0)
+
+    def clear(self) -> None:
+        with self._lock:
+            for key in [k for k, e in self._entries.items() if not e.building]:
+                del self._entries[key]

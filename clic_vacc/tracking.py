@@ -1,0 +1,93 @@
+"""Tracking a bunch through the misaligned machine: kernel inputs per
+longitudinal condition, the initial bunch, and one call of the kernel.
+
+`Tracker` knows the lattice, the sliced bunch and the machine parameters;
+it is what both the machine's pulses and the linear-model builder track
+with. It holds no settings: the condition, the kicks and the
+misalignments are arguments.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from . import kernels
+from .beam import SlicedBunch
+from .config import MachineConfig
+from .constants import ELECTRON_REST_ENERGY
+from .errors import Misalignment
+from .lattice import Lattice, slice_energy_gain
+from .optics import chain_strengths
+from .settings import Condition
+from .wakes import transverse_wake_matrix
+
+
+class Tracker:
+    def __init__(self, cfg: MachineConfig, lattice: Lattice, bunch: SlicedBunch):
+        self.cfg = cfg
+        self.lattice = lattice
+        self.bunch = bunch
+        self.mslice = bunch.macro_slice().astype(np.int64)
+        self.mweight = bunch.macro_weight()
+
+    @property
+    def n_macro(self) -> int:
+        return self.mweight.size
+
+    def longitudinal(self, c: Condition) -> tuple[kernels.Longitudinal, np.ndarray]:
+        """Kernel inputs fixed by the condition and the initial macroparticle energies [eV]."""
+        cfg, lat, b = self.cfg, self.lattice, self.bunch
+        L = cfg.structure_length
+        rf = slice_energy_gain(cfg.replace(longitudinal_wake=False), b, c.population, cfg.gradient, L) / L
+        loss = rf - slice_energy_gain(cfg, b, c.population, cfg.gradient, L) / L
+        factor = np.ones(lat.n_structures)
+        e0 = cfg.injection_energy * (1.0 + b.macro_energy_offset())
+        if c.energy_offset_mode == "injection":
+            e0 = e0 * (1.0 + c.energy_offset)
+        else:
+            factor[lat.struct_s < c.gradient_scaling_end] = 1.0 + c.energy_offset
+        if cfg.transverse_wake:
+            # per unit charge fraction, so the kernel can sum weight-scaled offsets
+            wake = transverse_wake_matrix(b.z, c.population * b.slice_weight,
+                                          cfg.iris_radius, cfg.cell_gap, cfg.cell_period) / b.slice_weight[None, :]
+        else:
+            wake = np.zeros((b.n_slices, b.n_slices))
+        lon = kernels.Longitudinal(chain_strengths(lat, c.scale_f, c.scale_d), factor, rf, loss, wake,
+                                   self.mslice, b.n_slices)
+        return lon, e0
+
+    def initial_beam(self, e0: np.ndarray) -> kernels.BeamState:
+        """On-axis macroparticles at energies e0 with the matched design beam matrices."""
+        cfg, lat = self.cfg, self.lattice
+        n = e0.size
+        sig = []
+        for plane, emit in ((0, cfg.emittance_x), (1, cfg.emittance_y)):
+            beta, alpha = lat.initial_twiss[plane]
+            geo = emit / (e0 / ELECTRON_REST_ENERGY)
+            s = np.empty((n, 3))
+            s[:, 0] = geo * beta
+            s[:, 1] = -geo * alpha
+            s[:, 2] = geo * (1.0 + alpha ** 2) / beta
+            sig.append(s)
+        return kernels.BeamState(e0.copy(), np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n),
+                                 sig[0], sig[1], self.mweight.copy())
+
+    def track(self, lon: kernels.Longitudinal, e0: np.ndarray, kicks_x, kicks_y, mis: Misalignment,
+              want_profile: bool = False, want_snap: bool = False, upto_bpm: int | None = None,
+              aperture: float | None = None, track_sigma: bool = True):
+        """Track one bunch; returns (BpmOut, final BeamState, quadrupole energy snapshot).
+
+        kicks_x/y [rad at the design energy]. A partial track stops at BPM
+        `upto_bpm` (views, no copies) and reports no final state beyond it.
+        """
+        lat = self.lattice
+        beam = self.initial_beam(e0)
+        out = kernels.empty_bpm_out(lat.n_bpms)
+        snap = np.zeros((lat.n_quads, e0.size)) if want_snap else np.zeros((1, 1))
+        cl = lat.compiled()
+        arrays = cl.arrays if upto_bpm is None else cl.upto(int(cl.bpm_action[upto_bpm]) + 1)
+        kicks = kernels.Kicks(np.asarray(kicks_x, dtype=float) * lat.quad_energy,
+                              np.asarray(kicks_y, dtype=float) * lat.quad_energy)
+        opt = kernels.TrackOptions(0, self.cfg.iris_radius if aperture is None else float(aperture),
+                                   bool(track_sigma or want_profile), bool(want_profile), bool(want_snap))
+        kernels.track(arrays, mis, lon, kicks, beam, out, opt, snap)
+        return out, beam, snap
