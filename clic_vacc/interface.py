@@ -124,48 +124,57 @@ class MachineInterface(abc.ABC):
 class InProcessMachine(MachineInterface):
     """MachineInterface over an in-process `Machine`.
 
-    `latency` pulses pass after each change before readings are used, as
-    the ROS machine does, so pulse accounting matches operation.
+    Requests go through `clic_vacc.control.MachineControl`, the control
+    system `linac_sim` runs too: validated on arrival, applied `latency`
+    pulses after the next one. A set call pulses the machine until its
+    request is applied (those `latency` settling pulses run under the old
+    state, as on the ROS machine), so pulse accounting matches operation.
     """
 
     def __init__(self, machine: Machine, latency: int = 0):
+        from .control import MachineControl, machine_layout
+
         self.machine = machine
         self.latency = int(latency)
-        lat = machine.lattice
-        self.layout = Layout(
-            bpm_names=machine.bpm_names(), bpm_s=lat.bpm_s.copy(), bpm_energy=lat.bpm_energy.copy(),
-            corrector_names=machine.corrector_names(), corrector_s=lat.quad_s.copy(),
-            corrector_energy=lat.quad_energy.copy(), corrector_chain=lat.quad_chain.copy(),
-            corrector_limit=machine.cfg.corrector_limit, nominal_population=machine.cfg.bunch_population,
-            bpm_resolution=machine.bpm_resolution)
-        self.model = DesignModel(machine.cfg, lat)
+        self.control = MachineControl(machine, self.latency)
+        self.layout = machine_layout(machine)
+        self.model = DesignModel(machine.cfg, machine.lattice)
         self._pulses = 0
 
-    def _settle(self):
-        for _ in range(self.latency):
-            self.machine.pulse()
+    def _settle(self, effective: int):
+        """Pulse until the requests effective at `effective` are applied."""
+        c = self.control
+        while c.frozen + 1 < effective:
+            c.pulse()
             self._pulses += 1
+        c.apply_due()
 
     def set_correctors(self, x=None, y=None) -> None:
-        self.machine.set_corrector_kicks(x=x, y=y)
-        self._settle()
+        c = self.control
+        effective = c.next_effective()
+        values = {p: c.validate(p, v) for p, v in (("x", x), ("y", y)) if v is not None}
+        for plane, v in values.items():  # both valid: both queued, for the same pulse
+            c.submit(plane, v)
+        self._settle(effective)
 
     def correctors(self):
         return self.machine.corrector_kicks()
 
     def set_condition(self, bunch_population=None, energy_offset=None, quad_scaling=None) -> None:
-        m = self.machine
-        if bunch_population is not None:
-            m.set_bunch_population(bunch_population)
-        if energy_offset is not None:
-            m.set_energy_offset(energy_offset)
-        if quad_scaling is not None:
-            m.set_quad_scaling(*quad_scaling)
-        self._settle()
+        from .control import ENERGY_OFFSET, POPULATION, QUAD_SCALING
+
+        c = self.control
+        effective = c.next_effective()
+        requests = [(k, v) for k, v in ((POPULATION, bunch_population), (ENERGY_OFFSET, energy_offset),
+                                        (QUAD_SCALING, quad_scaling)) if v is not None]
+        for kind, v in requests:
+            c.validate(kind, v)  # all or nothing
+        for kind, v in requests:
+            c.submit(kind, v)
+        self._settle(effective)
 
     def state(self) -> MachineState:
-        c = self.machine.condition
-        return MachineState(c.population, c.energy_offset, c.scale_f, c.scale_d, self.machine.settings_revision)
+        return self.control.state()
 
     def acquire(self, n_pulses: int, upto_bpm: int | None = None) -> Acquisition:
         if n_pulses < 1:
@@ -173,7 +182,7 @@ class InProcessMachine(MachineInterface):
         xs, ys, ids = [], [], []
         valid = np.ones(self.layout.n_bpms, dtype=bool)
         for _ in range(n_pulses):
-            p = self.machine.pulse(upto_bpm=upto_bpm)
+            p, _, _ = self.control.pulse(upto_bpm=upto_bpm)
             xs.append(p.bpm_x)
             ys.append(p.bpm_y)
             ids.append(p.pulse_id)
