@@ -10,7 +10,6 @@ from __future__ import annotations
 import array
 import json
 import math
-from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
@@ -18,6 +17,7 @@ from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescri
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
+from clic_vacc.control import Frame as BpmFrame
 from clic_vacc.interface import Layout, MachineState
 
 # ------------------------------------------------------------------- topics
@@ -37,6 +37,14 @@ TOPIC_TRUTH_EMITTANCE = "/clic/truth/emittance"
 TOPIC_TRUTH_PROFILE = "/clic/truth/emittance_profile"
 TOPIC_PROGRESS = "/clic/correction/progress"
 TOPIC_SUMMARY = "/clic/correction/summary"
+
+
+def node_topic(topic: str) -> str:
+    """The name a node creates `topic` under: relative (so a node started
+    with ``-r __ns:=/m2`` uses /m2/clic/...), except /diagnostics, which
+    stays global as ROS diagnostics aggregators expect. In the root
+    namespace it resolves to the TOPIC_* name itself."""
+    return topic if topic == TOPIC_DIAGNOSTICS else topic.lstrip("/")
 
 # ---------------------------------------------------------------------- QoS
 # Layout, configuration, readback, correction summary: a late joiner (or a
@@ -98,16 +106,6 @@ def float_multi_array(values, label: str = "", dims: Sequence[tuple[str, int]] |
     for name, size in (dims if dims is not None else ([(label, n)] if label else [])):
         msg.layout.dim.append(MultiArrayDimension(label=name, size=int(size), stride=int(size)))
     return msg
-
-
-@dataclass(frozen=True)
-class BpmFrame:
-    """One decoded /clic/bpm/{x,y} message."""
-
-    pulse_id: int
-    stamp_ns: int
-    state: MachineState
-    readings: np.ndarray  # [m], NaN = invalid
 
 
 def bpm_message(pulse_id: int, stamp_sec: int, stamp_nanosec: int, state: MachineState,
@@ -188,38 +186,7 @@ def layout_json(layout: Layout, latency_pulses: int) -> str:
     return json.dumps(layout_document(layout, latency_pulses))
 
 
-# --------------------------------------------------------------- validation
-def check_kicks(values, n: int, limit: float, what: str) -> np.ndarray:
-    """Validated copy of a full kick array, or ValueError naming the problem."""
-    v = np.asarray(values, dtype=np.float64)
-    if v.ndim != 1 or v.size != n:
-        raise ValueError(f"{what}: expected {n} values, got {v.size}")
-    bad = np.flatnonzero(~np.isfinite(v))
-    if bad.size:
-        raise ValueError(f"{what}: NaN or inf at index {int(bad[0])}")
-    over = np.flatnonzero(np.abs(v) > limit)
-    if over.size:
-        i = int(over[0])
-        raise ValueError(f"{what}: |{v[i]:.6g}| rad at index {i} beyond the corrector limit of {limit:g} rad")
-    return v.copy()
-
-
-def named_index(corrector_names: Sequence[str]) -> dict[str, tuple[str, int]]:
-    """'QF0012/y' -> ('y', 12) for every corrector and plane."""
-    out = {}
-    for i, n in enumerate(corrector_names):
-        for p in PLANES:
-            out[f"{n}/{p}"] = (p, i)
-    return out
-
-
-def check_finite_scalar(value, what: str) -> float:
-    v = float(value)
-    if not math.isfinite(v):
-        raise ValueError(f"{what}: NaN or inf")
-    return v
-
-
+# --------------------------------------------------------------------- JSON
 def json_safe(obj):
     """Nested structure with numpy arrays/scalars converted; NaN/inf -> None (strict JSON)."""
     if isinstance(obj, dict):
@@ -250,12 +217,14 @@ def parameter_descriptor(name: str, default, text: str, rng: tuple | None) -> Pa
     return d
 
 
-def parameter_usage(node_name: str, summary: Sequence[str], table) -> str:
-    """--help text: usage line, summary lines, then (name, default, text, range) rows."""
+def parameter_usage(node_name: str, summary: Sequence[str], table, epilog: Sequence[str] = ()) -> str:
+    """--help text: usage line, summary lines, then (name, default, text, range) rows, then epilog lines."""
     lines = [f"usage: {node_name} [--help] [--ros-args -p NAME:=VALUE ... | --params-file FILE]", "",
              *summary, "", "parameters:"]
     for name, default, text, rng in table:
         r = f", range [{rng[0]}, {rng[1]}]" if rng else ""
         lines.append(f"  {name} ({type(default).__name__}, default {default!r}{r})")
         lines.append(f"      {text}")
+    if epilog:
+        lines += ["", *epilog]
     return "\n".join(lines)

@@ -13,47 +13,65 @@ contract is msg_docs/topics.md. In short:
 * accepts corrector setpoints (full arrays or named partial updates), bunch
   population, energy offset and quadrupole chain scaling; every request is
   validated when it arrives, queued with the pulse id it becomes effective at
-  (``latency_pulses`` later) and applied just before that pulse; the applied
-  kicks are echoed on /clic/corrector/readback;
+  (``latency_pulses`` later) and applied just before that pulse
+  (`clic_vacc.control.MachineControl`, the same control system the
+  in-process machine uses); the applied kicks are echoed on
+  /clic/corrector/readback;
 * rejects bad input (NaN/inf, wrong length, beyond limits, negative charge,
   unknown names) with the reason on /diagnostics, keeping its last good
-  state, and keeps running.
+  state, and keeps running;
+* refuses to share its topics: at start it exits (status 3) if another node
+  publishes on its BPM topics or another node has its name; a second
+  machine runs under another namespace (``--ros-args -r __ns:=/m2``: its
+  topics are then /m2/clic/...). A publisher that appears later is
+  reported as an ERROR on /diagnostics every second.
 
 Threads: the executor (main thread) runs the subscription callbacks, which
 only validate and queue; a pulse thread runs the machine and publishes.
-With ``log_dir`` set, an embedded `McapRecorder` logs every topic of the run
-to one MCAP file.
+Linear models of new beam conditions are built on a worker thread
+(``Machine(background_builds=True)``); until one is ready the pulses under
+that condition are tracked in full, so a condition change never stalls the
+pulse loop for a model build. With ``log_dir`` set, an embedded
+`McapRecorder` logs every topic of the run to one MCAP file.
+
+Exit status: 0 stopped (SIGINT/SIGTERM, max_pulses), 1 error, 2 bad
+parameters, 3 another machine on these topics.
 
     linac_sim --ros-args -p machine:=A -p seed:=3 -p latency_pulses:=2
     linac_sim --ros-args --params-file config/linac_sim.yaml
 """
 from __future__ import annotations
 
-import math
-import os
 import sys
 import threading
 import time
-from collections import deque
-from dataclasses import dataclass, field
 from typing import Any, Sequence
 
 import numpy as np
 import yaml
 
 import rclpy
-import rclpy.utilities
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray, String
 
+from clic_vacc.settings import SettingError
 from clic_vacc_nodes import conversions as cv
+from clic_vacc_nodes.node_main import NodeExit, run_main, split_args
 
 NODE_NAME = "linac_sim"
 STATUS_PERIOD_S = 1.0  # periodic OK status and readback republish
 LINGER_S = 0.5  # after max_pulses: keep serving so reliable messages get out
+# At start, watch the graph this long (from node creation, beside the machine
+# build) for another machine before claiming the topics: Fast DDS discovery
+# on localhost took 0 to 2.7 s here (a missed initial announcement waits for
+# the next one).
+STARTUP_CHECK_S = 3.0
+EXIT_TOPICS_TAKEN = 3
+MACHINE_TOPICS = (cv.TOPIC_MACHINE_CONFIG, cv.TOPIC_LAYOUT, cv.TOPIC_BPM_X, cv.TOPIC_BPM_Y, cv.TOPIC_READBACK,
+                  cv.TOPIC_TRUTH_EMITTANCE, cv.TOPIC_TRUTH_PROFILE, cv.TOPIC_SETPOINT_X, cv.TOPIC_SETPOINT_Y,
+                  cv.TOPIC_SETPOINT_NAMED, cv.TOPIC_POPULATION, cv.TOPIC_ENERGY_OFFSET, cv.TOPIC_QUAD_SCALING)
 
 # name -> (default, description, range (lo, hi) or None). Declared up front,
 # read only (restart the node to change them), listed by --help.
@@ -71,6 +89,9 @@ PARAMETERS: dict[str, tuple[Any, str, tuple | None]] = {
                             (0, 1000000)),
     "log_dir": ("", "if non-empty, record every topic of the run to one MCAP file in this directory", None),
     "max_pulses": (0, "stop after this many pulses (0 = run until SIGINT)", (0, 2 ** 31 - 1)),
+    "startup_check_s": (STARTUP_CHECK_S, "at start, watch the ROS graph this long (from node creation, during "
+                                         "the machine build) for another machine on these topics or under this "
+                                         "name before publishing anything (0 = one look)", (0.0, 60.0)),
 }
 
 
@@ -87,31 +108,18 @@ def resolve_machine_file(machine: str) -> str:
     return resolve(machine)
 
 
-@dataclass
-class _Change:
-    """A validated request waiting for its pulse."""
-
-    kind: str  # x, y, named, population, energy_offset, quad_scaling
-    value: Any
-    topic: str
-    effective: int  # first pulse id it applies to
-
-
-@dataclass
-class _Stats:
-    rejected: int = 0
-    accepted: int = 0
-    last_status_t: float = field(default_factory=time.monotonic)
-    last_status_pulse: int = 0
-
-
 class LinacSim(Node):
-    """The machine node. `start()` launches the pulse thread; `stop()` ends it."""
+    """The machine node. `start()` launches the pulse thread; `stop()` ends it.
+
+    Raises `NodeExit` (status EXIT_TOPICS_TAKEN) at construction if another
+    machine already uses its topics or its name.
+    """
 
     def __init__(self, **node_kwargs):
         super().__init__(NODE_NAME, **node_kwargs)
+        t_node = time.monotonic()  # discovery of the graph runs from here, beside the machine build
         from clic_vacc.config import parse_machine_document
-        from clic_vacc.interface import InProcessMachine
+        from clic_vacc.control import MachineControl, machine_layout
         from clic_vacc.machine import Machine
 
         for name, (default, _, _) in PARAMETERS.items():
@@ -122,14 +130,19 @@ class LinacSim(Node):
         self.rate_hz = float(p["rate_hz"])
         self.profile_every = int(p["truth_profile_every"])
         self.max_pulses = int(p["max_pulses"])
+        self.topics = {t: self.resolve_topic_name(cv.node_topic(t)) for t in MACHINE_TOPICS}
+        self.bpm_topics = [self.topics[cv.TOPIC_BPM_X], self.topics[cv.TOPIC_BPM_Y]]
 
         path = resolve_machine_file(str(p["machine"]))
         with open(path, "r", encoding="utf-8") as fh:
             doc = yaml.safe_load(fh)
         cfg = parse_machine_document(doc, source=path)
         resolution = None if p["bpm_resolution"] < 0 else float(p["bpm_resolution"])
+        # background builds: a new condition's linear model is built on a
+        # worker thread, its pulses tracked meanwhile (no stall of the pulse loop)
         self.machine = Machine(cfg, seed=int(p["seed"]), misalignment=p["misalignment_file"] or None,
-                               bpm_resolution=resolution)
+                               bpm_resolution=resolution, background_builds=True)
+        self.control = MachineControl(self.machine, self.latency)
         if resolution is not None:
             entry = doc["parameters"]["bpm_resolution"]
             entry["value"] = resolution
@@ -137,46 +150,54 @@ class LinacSim(Node):
         # The design configuration only: the YAML has no seed and no offsets.
         self.config_text = yaml.safe_dump(doc, sort_keys=False)
         # Layout exactly as the in-process interface reports it.
-        self.layout = InProcessMachine(self.machine).layout
+        self.layout = machine_layout(self.machine)
         self.n_bpms, self.n_corr = self.layout.n_bpms, self.layout.n_correctors
-        self.limit = float(self.layout.corrector_limit)
-        self.nominal_population = float(self.layout.nominal_population)
-        self._names = cv.named_index(self.layout.corrector_names)
         self.hardware_id = f"clic_vacc/{cfg.name}"
 
-        # state shared between callbacks (executor thread) and the pulse thread
-        self._lock = threading.Lock()
-        self._queue: deque[_Change] = deque()
-        self._frozen = 0  # id of the last pulse whose settings are fixed
-        self._revision = 0  # corrector setpoint revision (bumped per pulse with a corrector change)
-        self._applied_at = 0
-        self._stats = _Stats()
+        # Refuse to share the topics (before creating any publisher of ours).
+        others = self._wait_for_others(t_node + float(p["startup_check_s"]))
+        if others:
+            raise NodeExit(f"refusing to start: {others}. Stop the other machine, or run this one under "
+                           f"another namespace (--ros-args -r __ns:=/other)", EXIT_TOPICS_TAKEN)
+
         self._diag_lock = threading.Lock()
         self._stop = threading.Event()
         self.done = threading.Event()  # pulse thread finished (max_pulses, error or stop)
         self._thread: threading.Thread | None = None
         self.pulses = 0
+        self.missed_slots = 0  # fixed-rate pulse slots skipped after a slow pulse
         self.error: BaseException | None = None
+        self._last_status_t = time.monotonic()
+        self._last_status_pulse = 0
+        self._last_status_missed = 0
+        self._shared_reported = ""
 
         # publishers
-        self.pub_config = self.create_publisher(String, cv.TOPIC_MACHINE_CONFIG, cv.LATCHED_QOS)
-        self.pub_layout = self.create_publisher(String, cv.TOPIC_LAYOUT, cv.LATCHED_QOS)
-        self.pub_bpm_x = self.create_publisher(Float64MultiArray, cv.TOPIC_BPM_X, cv.STREAM_QOS)
-        self.pub_bpm_y = self.create_publisher(Float64MultiArray, cv.TOPIC_BPM_Y, cv.STREAM_QOS)
-        self.pub_readback = self.create_publisher(Float64MultiArray, cv.TOPIC_READBACK, cv.LATCHED_QOS)
-        self.pub_diag = self.create_publisher(DiagnosticArray, cv.TOPIC_DIAGNOSTICS, cv.DIAGNOSTICS_QOS)
-        self.pub_truth = self.create_publisher(Float64MultiArray, cv.TOPIC_TRUTH_EMITTANCE, cv.STREAM_QOS)
-        self.pub_profile = self.create_publisher(Float64MultiArray, cv.TOPIC_TRUTH_PROFILE, cv.STREAM_QOS)
+        def pub(msg_type, topic, qos):
+            return self.create_publisher(msg_type, cv.node_topic(topic), qos)
+
+        self.pub_config = pub(String, cv.TOPIC_MACHINE_CONFIG, cv.LATCHED_QOS)
+        self.pub_layout = pub(String, cv.TOPIC_LAYOUT, cv.LATCHED_QOS)
+        self.pub_bpm_x = pub(Float64MultiArray, cv.TOPIC_BPM_X, cv.STREAM_QOS)
+        self.pub_bpm_y = pub(Float64MultiArray, cv.TOPIC_BPM_Y, cv.STREAM_QOS)
+        self.pub_readback = pub(Float64MultiArray, cv.TOPIC_READBACK, cv.LATCHED_QOS)
+        self.pub_diag = pub(DiagnosticArray, cv.TOPIC_DIAGNOSTICS, cv.DIAGNOSTICS_QOS)
+        self.pub_truth = pub(Float64MultiArray, cv.TOPIC_TRUTH_EMITTANCE, cv.STREAM_QOS)
+        self.pub_profile = pub(Float64MultiArray, cv.TOPIC_TRUTH_PROFILE, cv.STREAM_QOS)
 
         # subscriptions: validate and queue only
-        self.create_subscription(Float64MultiArray, cv.TOPIC_SETPOINT_X,
-                                 lambda m: self._on_array(m, "x", cv.TOPIC_SETPOINT_X), cv.COMMAND_QOS)
-        self.create_subscription(Float64MultiArray, cv.TOPIC_SETPOINT_Y,
-                                 lambda m: self._on_array(m, "y", cv.TOPIC_SETPOINT_Y), cv.COMMAND_QOS)
-        self.create_subscription(JointState, cv.TOPIC_SETPOINT_NAMED, self._on_named, cv.COMMAND_QOS)
-        self.create_subscription(Float64, cv.TOPIC_POPULATION, self._on_population, cv.COMMAND_QOS)
-        self.create_subscription(Float64, cv.TOPIC_ENERGY_OFFSET, self._on_energy_offset, cv.COMMAND_QOS)
-        self.create_subscription(Float64MultiArray, cv.TOPIC_QUAD_SCALING, self._on_quad_scaling, cv.COMMAND_QOS)
+        def sub(msg_type, topic, to_request):
+            resolved = self.topics[topic]
+            self.create_subscription(msg_type, cv.node_topic(topic),
+                                     lambda m: self._on_request(resolved, *to_request(m)), cv.COMMAND_QOS)
+
+        sub(Float64MultiArray, cv.TOPIC_SETPOINT_X, lambda m: ("x", cv.from_float_array(m.data)))
+        sub(Float64MultiArray, cv.TOPIC_SETPOINT_Y, lambda m: ("y", cv.from_float_array(m.data)))
+        sub(JointState, cv.TOPIC_SETPOINT_NAMED,
+            lambda m: ("named", (list(m.name), cv.from_float_array(m.position))))
+        sub(Float64, cv.TOPIC_POPULATION, lambda m: ("population", float(m.data)))
+        sub(Float64, cv.TOPIC_ENERGY_OFFSET, lambda m: ("energy_offset", float(m.data)))
+        sub(Float64MultiArray, cv.TOPIC_QUAD_SCALING, lambda m: ("quad_scaling", cv.from_float_array(m.data)))
 
         self.pub_config.publish(String(data=self.config_text))
         self.pub_layout.publish(String(data=cv.layout_json(self.layout, self.latency)))
@@ -184,7 +205,39 @@ class LinacSim(Node):
         self.get_logger().info(
             f"machine {cfg.name} ({path}): {self.n_bpms} BPMs, {self.n_corr} correctors, "
             f"{self.layout.bpm_s[-1]:.1f} m; rate {self.rate_hz:g} Hz (0 = free running), "
-            f"latency {self.latency} pulses")
+            f"latency {self.latency} pulses; topics under {self.bpm_topics[0].rsplit('/bpm/', 1)[0]}/")
+
+    # ------------------------------------------------------------ the graph
+    def _others(self, own_publishers: int) -> str:
+        """Why another machine shares our topics ('' if none): publishers on
+        the BPM topics beyond our own, or a second node with our name."""
+        found = []
+        for t in self.bpm_topics:
+            infos = self.get_publishers_info_by_topic(t)
+            if len(infos) > own_publishers:
+                nodes = sorted({f"{i.node_namespace.rstrip('/')}/{i.node_name}" for i in infos})
+                found.append(f"{len(infos) - own_publishers} other publisher(s) on {t} (nodes {nodes})")
+        me = (self.get_name(), self.get_namespace())
+        n_named = sum(1 for nn in self.get_node_names_and_namespaces() if nn == me)
+        if n_named > 1:
+            found.append(f"{n_named - 1} other node(s) named {self.get_fully_qualified_name()} in the graph")
+        return "; ".join(found)
+
+    def _wait_for_others(self, deadline: float) -> str:
+        """Poll the graph until deadline (discovery takes a moment) for another
+        machine; once one is seen, up to 1 s more for its node name (a
+        publisher is often known before the node that owns it)."""
+        named_by = None
+        while True:
+            others = self._others(own_publishers=0)
+            now = time.monotonic()
+            if others and named_by is None:
+                named_by = now + 1.0
+            if others and ("_NODE_NAME_UNKNOWN_" not in others or now >= named_by):
+                return others
+            if not others and now >= deadline:
+                return ""
+            time.sleep(0.05)
 
     # ------------------------------------------------------------ lifecycle
     def start(self) -> None:
@@ -195,6 +248,7 @@ class LinacSim(Node):
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout)
+        self.machine.conditions.close()
 
     # ------------------------------------------------------------ diagnostics
     def _diag(self, level: bytes, name: str, message: str, values: dict) -> None:
@@ -206,156 +260,51 @@ class LinacSim(Node):
         with self._diag_lock:
             self.pub_diag.publish(msg)
 
-    def _reject(self, topic: str, reason: str, value: Any, level=DiagnosticStatus.ERROR) -> None:
-        with self._lock:
-            self._stats.rejected += 1
-            after = self._frozen
-        text = repr(value)
+    def _reject(self, topic: str, reason: str, value: Any, after: int, level=DiagnosticStatus.ERROR) -> None:
+        text = repr(value.tolist() if isinstance(value, np.ndarray) else value)
         if len(text) > 200:
             text = text[:197] + "..."
         self._diag(level, f"{NODE_NAME}/input", reason,
                    {"topic": topic, "value": text, "received_after_pulse": after})
         self.get_logger().warning(f"rejected {topic}: {reason}")
 
-    def _queue_change(self, kind: str, value: Any, topic: str) -> None:
-        with self._lock:
-            after = self._frozen
-            eff = after + 1 + self.latency
-            self._queue.append(_Change(kind, value, topic, eff))
-            self._stats.accepted += 1
-        self._diag(DiagnosticStatus.OK, f"{NODE_NAME}/input", f"accepted, effective at pulse {eff}",
-                   {"topic": topic, "received_after_pulse": after, "effective_pulse": eff})
-
     # --------------------------------------------------------------- inputs
-    def _on_array(self, msg: Float64MultiArray, plane: str, topic: str) -> None:
-        data = cv.from_float_array(msg.data)
+    def _on_request(self, topic: str, kind: str, value) -> None:
+        """Validate (clic_vacc.settings, through the control) and queue, or reject with the reason."""
+        from clic_vacc.control import EmptyRequest
+
         try:
-            kicks = cv.check_kicks(data, self.n_corr, self.limit, f"corrector {plane}")
-        except ValueError as exc:
-            self._reject(topic, str(exc), data)
+            ch = self.control.submit(kind, value, topic)
+        except SettingError as exc:
+            level = DiagnosticStatus.WARN if isinstance(exc, EmptyRequest) else DiagnosticStatus.ERROR
+            shown = dict(zip(value[0], value[1].tolist())) if kind == "named" else value
+            self._reject(topic, str(exc), shown, self.control.frozen, level)
             return
-        self._queue_change(plane, kicks, topic)
-
-    def _on_named(self, msg: JointState) -> None:
-        topic = cv.TOPIC_SETPOINT_NAMED
-        names, pos = list(msg.name), cv.from_float_array(msg.position)
-        value = dict(zip(names, pos.tolist()))
-        if not names:
-            self._reject(topic, "empty setpoint: no names", value, DiagnosticStatus.WARN)
-            return
-        if len(names) != pos.size:
-            self._reject(topic, f"{len(names)} names but {pos.size} positions", value)
-            return
-        unknown = [n for n in names if n not in self._names]
-        if unknown:
-            self._reject(topic, f"unknown corrector name(s) {unknown[:5]} (expected e.g. "
-                                f"'{self.layout.corrector_names[0]}/y')", value)
-            return
-        if len(set(names)) != len(names):
-            self._reject(topic, "duplicate corrector names", value)
-            return
-        for n, v in zip(names, pos):
-            if not math.isfinite(v):
-                self._reject(topic, f"{n}: NaN or inf", value)
-                return
-            if abs(v) > self.limit:
-                self._reject(topic, f"{n}: |{v:.6g}| rad beyond the corrector limit of {self.limit:g} rad", value)
-                return
-        self._queue_change("named", [(*self._names[n], float(v)) for n, v in zip(names, pos)], topic)
-
-    def _on_population(self, msg: Float64) -> None:
-        topic, v = cv.TOPIC_POPULATION, float(msg.data)
-        hi = 2.0 * self.nominal_population
-        if not math.isfinite(v):
-            self._reject(topic, "bunch population: NaN or inf", v)
-        elif v <= 0:
-            self._reject(topic, f"bunch population must be > 0 particles, got {v:g}", v)
-        elif v > hi:
-            self._reject(topic, f"bunch population {v:g} beyond the limit of {hi:g} (2x nominal)", v)
-        else:
-            self._queue_change("population", v, topic)
-
-    def _on_energy_offset(self, msg: Float64) -> None:
-        topic, v = cv.TOPIC_ENERGY_OFFSET, float(msg.data)
-        if not math.isfinite(v):
-            self._reject(topic, "energy offset: NaN or inf", v)
-        elif abs(v) > 0.1:
-            self._reject(topic, f"energy offset {v:g} beyond |delta| <= 0.1", v)
-        else:
-            self._queue_change("energy_offset", v, topic)
-
-    def _on_quad_scaling(self, msg: Float64MultiArray) -> None:
-        topic, d = cv.TOPIC_QUAD_SCALING, cv.from_float_array(msg.data)
-        if d.size != 2:
-            self._reject(topic, f"quad scaling: expected 2 values [scale_f, scale_d], got {d.size}", d.tolist())
-        elif not np.all(np.isfinite(d)):
-            self._reject(topic, "quad scaling: NaN or inf", d.tolist())
-        elif np.any((d < 0.5) | (d > 1.5)):
-            self._reject(topic, f"quad scaling {d.tolist()} outside [0.5, 1.5]", d.tolist())
-        else:
-            self._queue_change("quad_scaling", (float(d[0]), float(d[1])), topic)
+        self._diag(DiagnosticStatus.OK, f"{NODE_NAME}/input", f"accepted, effective at pulse {ch.effective}",
+                   {"topic": topic, "received_after_pulse": ch.received_after, "effective_pulse": ch.effective})
 
     # ---------------------------------------------------------------- pulses
-    def _apply(self, changes: list[_Change], pulse_id: int) -> None:
-        from clic_vacc.machine import SettingError
-
-        m = self.machine
-        corr_changed = False
-        for ch in changes:
-            try:
-                if ch.kind in ("x", "y", "named"):
-                    kx, ky = m.corrector_kicks()
-                    if ch.kind == "x":
-                        kx = ch.value
-                    elif ch.kind == "y":
-                        ky = ch.value
-                    else:
-                        for plane, i, v in ch.value:
-                            (kx if plane == "x" else ky)[i] = v
-                    m.set_corrector_kicks(x=kx, y=ky)
-                    corr_changed = True
-                elif ch.kind == "population":
-                    m.set_bunch_population(ch.value)
-                elif ch.kind == "energy_offset":
-                    m.set_energy_offset(ch.value, mode="injection")
-                elif ch.kind == "quad_scaling":
-                    m.set_quad_scaling(*ch.value)
-            except SettingError as exc:  # validated on arrival; belt and braces
-                self._reject(ch.topic, f"rejected by the machine at pulse {pulse_id}: {exc}", ch.value)
-        if corr_changed:
-            with self._lock:
-                self._revision += 1
-                self._applied_at = pulse_id
-            self._publish_readback()
-
     def _publish_readback(self) -> None:
-        kx, ky = self.machine.corrector_kicks()
-        with self._lock:
-            rev, at = self._revision, self._applied_at
-        self.pub_readback.publish(cv.readback_message(rev, at, kx, ky))
+        self.pub_readback.publish(cv.readback_message(*self.control.readback()))
+
+    def _before_pulse(self, prep) -> None:
+        for ch, reason in prep.rejected:
+            self._reject(ch.source, reason, ch.value, prep.pulse_id - 1)
+        if prep.corrector_changed:
+            self._publish_readback()  # just before the first pulse under the new kicks
 
     def state(self):
-        from clic_vacc.interface import MachineState
-
-        c = self.machine.condition
-        return MachineState(c.population, c.energy_offset, c.scale_f, c.scale_d, self._revision)
+        return self.control.state()
 
     def pulse_once(self) -> None:
-        with self._lock:
-            pid = self._frozen + 1
-            due = []
-            while self._queue and self._queue[0].effective <= pid:
-                due.append(self._queue.popleft())
-            self._frozen = pid
-        if due:
-            self._apply(due, pid)
+        pid = self.control.frozen + 1
         # the first pulse too, so a log always has the profile before any change
         profile = self.profile_every > 0 and (pid == 1 or pid % self.profile_every == 0)
-        p = self.machine.pulse(profile=profile)
-        if p.pulse_id != pid:
-            raise RuntimeError(f"pulse id mismatch: machine {p.pulse_id}, node {pid}")
+        p, st, prep = self.control.pulse(before=self._before_pulse, profile=profile)
+        if p.pulse_id != prep.pulse_id:
+            raise RuntimeError(f"pulse id mismatch: machine {p.pulse_id}, control {prep.pulse_id}")
+        pid = prep.pulse_id
         stamp = self.get_clock().now().seconds_nanoseconds()
-        st = self.state()
         self.pub_bpm_x.publish(cv.bpm_message(pid, stamp[0], stamp[1], st, p.bpm_x))
         self.pub_bpm_y.publish(cv.bpm_message(pid, stamp[0], stamp[1], st, p.bpm_y))
         self.pub_truth.publish(cv.float_multi_array([pid, p.truth.emittance_x, p.truth.emittance_y],
@@ -369,24 +318,34 @@ class LinacSim(Node):
 
     def _status(self) -> None:
         now = time.monotonic()
-        with self._lock:
-            st = self._stats
-            dt = now - st.last_status_t
-            rate = (self.pulses - st.last_status_pulse) / dt if dt > 0 else 0.0
-            st.last_status_t, st.last_status_pulse = now, self.pulses
-            pending, rejected, accepted = len(self._queue), st.rejected, st.accepted
-        s = self.state()
+        dt = now - self._last_status_t
+        rate = (self.pulses - self._last_status_pulse) / dt if dt > 0 else 0.0
+        missed = self.missed_slots - self._last_status_missed
+        self._last_status_t, self._last_status_pulse, self._last_status_missed = now, self.pulses, self.missed_slots
+        c = self.control
+        s = c.state()
         self._diag(DiagnosticStatus.OK, f"{NODE_NAME}/machine", "running", {
             "pulse_id": self.pulses, "pulse_rate_hz": f"{rate:.1f}", "rate_hz_requested": self.rate_hz,
-            "corrector_revision": s.corrector_revision, "bunch_population": s.bunch_population,
-            "energy_offset": s.energy_offset, "quad_scale_f": s.quad_scale_f, "quad_scale_d": s.quad_scale_d,
-            "latency_pulses": self.latency, "pending_changes": pending, "accepted_total": accepted,
-            "rejected_total": rejected})
+            "missed_pulses": self.missed_slots, "corrector_revision": s.corrector_revision,
+            "bunch_population": s.bunch_population, "energy_offset": s.energy_offset,
+            "quad_scale_f": s.quad_scale_f, "quad_scale_d": s.quad_scale_d, "latency_pulses": self.latency,
+            "pending_changes": c.pending(), "accepted_total": c.accepted, "rejected_total": c.rejected,
+            "models_pending": self.machine.conditions.pending()})
+        if missed:
+            self.get_logger().warning(
+                f"missed {missed} pulse slots in the last {dt:.1f} s: {rate:.1f} Hz of {self.rate_hz:g} Hz "
+                f"requested ({self.missed_slots} missed in total)")
         self._publish_readback()
+        others = self._others(own_publishers=1)
+        if others:
+            self._diag(DiagnosticStatus.ERROR, f"{NODE_NAME}/machine", f"topics shared: {others}", {})
+            if others != self._shared_reported:
+                self.get_logger().error(f"another machine shares the topics: {others}")
+        self._shared_reported = others
 
     def _run(self) -> None:
         period = 1.0 / self.rate_hz if self.rate_hz > 0 else 0.0
-        next_pulse = time.monotonic()
+        next_pulse = t_start = time.monotonic()
         next_status = next_pulse
         try:
             while not self._stop.is_set():
@@ -402,9 +361,12 @@ class LinacSim(Node):
                     # free running: let the executor thread (setpoints) take
                     # the GIL now, not after the 5 ms switch interval
                     time.sleep(0)
-                if period:
+                else:
                     # fixed rate; after a stall, restart the schedule rather than burst
+                    # (the slots it skipped count as missed pulses)
                     next_pulse = max(next_pulse + period, time.monotonic() - period)
+                    slots = int((time.monotonic() - t_start) / period)  # slots due before this instant
+                    self.missed_slots = max(self.missed_slots, slots - self.pulses)
                 if self.max_pulses and self.pulses >= self.max_pulses:
                     self._status()
                     break
@@ -416,68 +378,37 @@ class LinacSim(Node):
             self.done.set()
 
 
-def _parse_cli(argv: Sequence[str]) -> tuple[bool, list[str]]:
-    """(help requested, leftover non-ROS arguments)."""
-    rest = rclpy.utilities.remove_ros_args(list(argv))[1:]
-    return any(a in ("-h", "--help") for a in rest), [a for a in rest if a not in ("-h", "--help")]
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv if argv is None else argv)
-    want_help, extra = _parse_cli(argv)
-    if want_help:
-        print(usage())
-        return 0
-    if extra:
-        print(f"{NODE_NAME}: unexpected argument(s) {extra}\n\n{usage()}", file=sys.stderr)
-        return 2
-    rclpy.init(args=argv)
-    node = recorder = None
-    executor = SingleThreadedExecutor()
-    rc = 0
-    try:
-        node = LinacSim()
-        executor.add_node(node)
+    rc = split_args(NODE_NAME, argv, usage)
+    if rc is not None:
+        return rc
+
+    def body(session) -> int:
+        node = session.add(LinacSim())
+        session.on_close(lambda: print(f"{NODE_NAME}: stopped after {node.pulses} pulses", flush=True))
         if node.params["log_dir"]:
             from clic_vacc_nodes.recorder import McapRecorder
 
-            recorder = McapRecorder(all_topics=True, log_dir=node.params["log_dir"], prefix=NODE_NAME,
-                                    node_name=f"{NODE_NAME}_recorder")
-            executor.add_node(recorder)
+            recorder = session.add(McapRecorder(all_topics=True, log_dir=node.params["log_dir"], prefix=NODE_NAME,
+                                                node_name=f"{NODE_NAME}_recorder"))
+
+            def close_log():
+                recorder.close()
+                print(f"{NODE_NAME}: wrote {recorder.message_count} messages to {recorder.path}", flush=True)
+
+            session.on_close(close_log)
             # let the recorder discover our topics before the first pulses
-            executor.spin_once(timeout_sec=0.05)
+            session.executor.spin_once(timeout_sec=0.05)
+        session.on_close(node.stop)  # first: no pulses while the log closes
         node.start()
-        while rclpy.ok() and not node.done.is_set():
-            executor.spin_once(timeout_sec=0.1)
+        session.spin(until=node.done.is_set)
         if node.done.is_set():
             deadline = time.monotonic() + LINGER_S
-            while rclpy.ok() and time.monotonic() < deadline:
-                executor.spin_once(timeout_sec=0.05)
-        if node.error is not None:
-            rc = 1
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except Exception as exc:  # bad parameters, unreadable machine file ...
-        print(f"{NODE_NAME}: error: {type(exc).__name__}: {exc}", file=sys.stderr)
-        rc = 1
-    finally:
-        if node is not None:
-            node.stop()
-        if recorder is not None:
-            recorder.close()
-            print(f"{NODE_NAME}: wrote {recorder.message_count} messages to {recorder.path}", flush=True)
-        if node is not None:
-            print(f"{NODE_NAME}: stopped after {node.pulses} pulses", flush=True)
-        for n in (recorder, node):
-            if n is not None:
-                try:
-                    executor.remove_node(n)
-                    n.destroy_node()
-                except Exception:  # noqa: BLE001 - context already shut down by a signal
-                    pass
-        executor.shutdown(timeout_sec=0)
-        rclpy.try_shutdown()
-    return rc
+            session.spin(until=lambda: time.monotonic() >= deadline, period_s=0.05)
+        return 1 if node.error is not None else 0
+
+    return run_main(NODE_NAME, argv, body)
 
 
 if __name__ == "__main__":

@@ -244,34 +244,32 @@ def _parse_args(argv: Sequence[str]) -> argparse.Namespace:
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
+    from clic_vacc_nodes.node_main import run_main
+
     argv = list(sys.argv if argv is None else argv)
     args = _parse_args(rclpy.utilities.remove_ros_args(argv)[1:])
-    # rclpy's default signal handlers turn SIGINT and SIGTERM into a context
-    # shutdown, which makes spin() raise ExternalShutdownException.
-    rclpy.init(args=argv)
-    node = None
-    try:
-        node = McapRecorder(
+
+    def body(session) -> int:
+        node = session.add(McapRecorder(
             args.output, topics=args.topics or (), all_topics=args.all,
             exclude=args.exclude, include_hidden=args.include_hidden_topics,
             log_dir=args.log_dir, prefix=args.prefix, queue_depth=args.queue_depth,
             chunk_size=args.chunk_size, compression=args.compression,
-            flush_interval_s=args.flush_interval)
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            # Close the file first: it needs no ROS, and must happen even if
-            # tearing down the node fails after a signal.
+            flush_interval_s=args.flush_interval))
+
+        def close():
+            # Close the file before the node goes: it needs no ROS, and must
+            # happen even if tearing down the node fails after a signal.
             node.close()
             print(f"recorder: wrote {node.message_count} messages to {node.path}", flush=True)
-            try:
-                node.destroy_node()
-            except Exception:
-                pass
-        rclpy.try_shutdown()
-    return 0
+
+        session.on_close(close)
+        # rclpy's signal handlers turn SIGINT and SIGTERM into a context
+        # shutdown, which ends the spin.
+        session.spin()
+        return 0
+
+    return run_main("recorder", argv, body)
 
 
 if __name__ == "__main__":

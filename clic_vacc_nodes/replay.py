@@ -170,6 +170,8 @@ def _parse_args(argv: Sequence[str]) -> argparse.Namespace:
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
+    from clic_vacc_nodes.node_main import run_main
+
     argv = list(sys.argv if argv is None else argv)
     args = _parse_args(rclpy.utilities.remove_ros_args(argv)[1:])
     if args.rate < 0:
@@ -178,11 +180,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     if not os.path.isfile(args.log):
         print(f"replay: no such file: {args.log}", file=sys.stderr)
         return 2
-    rclpy.init(args=argv)
-    node = None
-    try:
-        node = McapReplayer(args.log, rate=args.rate, topics=args.topics,
-                            queue_depth=args.queue_depth)
+
+    def body(session) -> int:
+        node = session.add(McapReplayer(args.log, rate=args.rate, topics=args.topics,
+                                        queue_depth=args.queue_depth), spin=False)
         if args.wait_subscribers > 0:
             node.wait_for_subscribers(args.wait_subscribers)
         while node.context.ok():
@@ -192,16 +193,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         if node.context.ok():
             node.wait_for_acks(args.linger)
         print(f"replay: published {node.published} messages", flush=True)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            try:
-                node.destroy_node()
-            except Exception:
-                pass
-        rclpy.try_shutdown()
-    return 0
+        return 0
+
+    return run_main("replay", argv, body)
 
 
 if __name__ == "__main__":

@@ -15,3 +15,4 @@ linac_sim:
     truth_profile_every: 0    # /clic/truth/emittance_profile at pulse 1 and every N pulses; 0 = never
     log_dir: ""               # non-empty: record every topic to <log_dir>/linac_sim_<date>_<time>.mcap
     max_pulses: 0             # stop after N pulses; 0 = until SIGINT
+    startup_check_s: 3.0      # watch the ROS graph this long at start for another machine on these topics (0.0 = one look)
