@@ -11,10 +11,21 @@ default; `schedule` is a YAML string), plus `timeout_s` and `linger_s`.
 
 * /clic/correction/progress (std_msgs/String, JSON) after every window iteration;
 * /clic/correction/summary (std_msgs/String, JSON, transient_local) at the end;
-* SIGINT/SIGTERM: the run stops after the current window iteration, leaves
-  the machine at the nominal condition, and the summary (status "stopped")
-  lists every applied kick (from the readback). A second signal aborts at once.
-* Exit status: 0 done or stopped, 3 machine timeout, 2 bad parameters, 1 other error.
+* logs its phases from the start (connecting, connected, correcting), every
+  window iteration, a heartbeat every few seconds in between (pulses used,
+  discarded, missed and the missed-pulse rate), and the outcome;
+* SIGINT/SIGTERM: the run stops within one pulse wait (0.1 s), puts back
+  the kicks of the last completed window iteration and the nominal
+  condition, and the summary (status "stopped") lists every applied kick
+  (from the readback). A second signal aborts at once (status "aborted").
+* Someone else changing the machine under it (a condition or corrector
+  change, a restart, a second machine on its topics) stops the run at once
+  with status "foreign_change" and the cause; it never re-measures over a
+  foreign change and never undoes it.
+
+Exit status (msg_docs/topics.md): 0 done, 130 stopped by the user
+(SIGINT/SIGTERM), 3 timeout, 4 machine lost, 5 foreign change, 2 bad
+parameters, 1 other error.
 
     dw_corrector --ros-args -p method:=DW -p pulses:=2
     dw_corrector --ros-args --params-file config/dw_corrector.yaml
@@ -29,19 +40,32 @@ import threading
 import time
 from typing import Any, Sequence
 
+import numpy as np
 import yaml
 
-import rclpy
-import rclpy.utilities
 from rclpy.node import Node
-from rclpy.signals import SignalHandlerOptions
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from std_msgs.msg import String
 
 from clic_vacc_nodes import conversions as cv
+from clic_vacc_nodes.node_main import BadParameters, run_main, split_args
 
 NODE_NAME = "dw_corrector"
-EXIT_OK, EXIT_ERROR, EXIT_PARAMS, EXIT_TIMEOUT = 0, 1, 2, 3
+EXIT_OK, EXIT_ERROR, EXIT_PARAMS, EXIT_TIMEOUT, EXIT_MACHINE_LOST, EXIT_FOREIGN = 0, 1, 2, 3, 4, 5
+EXIT_STOPPED = 130  # 128 + SIGINT: the shell's "interrupted"
+# (status in the summary, exit status, meaning): the --help text and msg_docs/topics.md
+EXIT_CODES = (
+    ("done", EXIT_OK, "the correction ran to the end"),
+    ("stopped / aborted", EXIT_STOPPED, "SIGINT/SIGTERM (aborted: a second one, during the clean-up)"),
+    ("timeout", EXIT_TIMEOUT, "the machine did not confirm a request, or sent no pulse under the requested "
+                              "state, for timeout_s (also: no machine at start)"),
+    ("machine_lost", EXIT_MACHINE_LOST, "the connected machine fell silent for timeout_s"),
+    ("foreign_change", EXIT_FOREIGN, "someone else changed the machine (condition, correctors), it restarted "
+                                     "(pulse ids or revision went back), or a second machine shares its topics"),
+    ("-", EXIT_PARAMS, "bad parameters"),
+    ("error", EXIT_ERROR, "any other error (the summary says which)"),
+)
+HEARTBEAT_S = 5.0  # log a line at least this often while the correction runs
 
 # Descriptions and ranges of the CorrectionSettings fields (the dataclass
 # gives names, types and defaults; a field missing here still gets declared).
@@ -77,11 +101,15 @@ def usage() -> str:
     return cv.parameter_usage(
         NODE_NAME, ["Beam-based alignment over the clic_vacc ROS interface (default DW, measured responses).",
                     "Parameters mirror clic_vacc.correction.CorrectionSettings; topics in msg_docs/topics.md."],
-        parameter_table())
+        parameter_table(),
+        ["exit status:"] + [f"  {code:3d}  {status}: {text}" for status, code, text in EXIT_CODES])
 
 
 def settings_from_node(node: Node):
-    """Declare every parameter; -> (CorrectionSettings, node options dict)."""
+    """Declare every parameter; -> (CorrectionSettings, node options dict).
+
+    rclpy refuses values outside the declared ranges (ParameterException,
+    with the reason); CorrectionSettings' own checks raise BadParameters."""
     from clic_vacc.correction import CorrectionSettings
 
     values = {}
@@ -90,32 +118,52 @@ def settings_from_node(node: Node):
         values[name] = node.get_parameter(name).value
     opts = {k: values.pop(k) for k in NODE_PARAMS}
     fields = {f.name: f for f in dataclasses.fields(CorrectionSettings)}
-    if "schedule" in values and isinstance(values["schedule"], str):
-        sched = yaml.safe_load(values["schedule"]) or []
-        if not isinstance(sched, list):
-            raise ValueError(f"schedule must be a YAML list, got {values['schedule']!r}")
-        values["schedule"] = sched
-    values = {k: v for k, v in values.items() if k in fields}
-    return CorrectionSettings.from_dict(values), opts
+    try:
+        if "schedule" in values and isinstance(values["schedule"], str):
+            sched = yaml.safe_load(values["schedule"]) or []
+            if not isinstance(sched, list):
+                raise ValueError(f"schedule must be a YAML list, got {values['schedule']!r}")
+            values["schedule"] = sched
+        values = {k: v for k, v in values.items() if k in fields}
+        return CorrectionSettings.from_dict(values), opts
+    except (ValueError, TypeError, yaml.YAMLError) as exc:
+        raise BadParameters(f"bad parameters: {exc}") from None
 
 
 class _Stopper:
-    """SIGINT/SIGTERM -> stop after the current step; a second one aborts."""
+    """SIGINT/SIGTERM -> stop (within one pulse wait); a second one aborts."""
 
     def __init__(self, node: Node):
         self.node = node
         self.event = threading.Event()
+        self.count = 0
 
     def __call__(self, signum, frame):
+        self.count += 1
         if self.event.is_set():
             raise KeyboardInterrupt
         self.event.set()
         self.node.get_logger().warning(
-            f"{signal.Signals(signum).name}: stopping after the current step (again to abort)")
+            f"{signal.Signals(signum).name}: stopping (again to abort)")
 
     def install(self):
         signal.signal(signal.SIGINT, self)
         signal.signal(signal.SIGTERM, self)
+
+
+def exit_status(exc: BaseException | None, stopped: bool = False) -> tuple[str, int]:
+    """(summary status, exit status) of a run that ended with `exc` (None: it returned)."""
+    from clic_vacc_nodes.ros_machine import ForeignChange, MachineLost, MachineTimeout, StopRequested
+
+    if exc is None:
+        return ("stopped", EXIT_STOPPED) if stopped else ("done", EXIT_OK)
+    for typ, status, code in ((StopRequested, "stopped", EXIT_STOPPED), (KeyboardInterrupt, "aborted", EXIT_STOPPED),
+                              (ForeignChange, "foreign_change", EXIT_FOREIGN),
+                              (MachineLost, "machine_lost", EXIT_MACHINE_LOST),
+                              (MachineTimeout, "timeout", EXIT_TIMEOUT)):
+        if isinstance(exc, typ):
+            return status, code
+    return "error", EXIT_ERROR
 
 
 class DwCorrector:
@@ -123,11 +171,19 @@ class DwCorrector:
 
     def __init__(self, node: Node, settings, opts: dict):
         self.node, self.settings, self.opts = node, settings, opts
-        self.pub_progress = node.create_publisher(String, cv.TOPIC_PROGRESS, cv.COMMAND_QOS)
-        self.pub_summary = node.create_publisher(String, cv.TOPIC_SUMMARY, cv.LATCHED_QOS)
+        self.pub_progress = node.create_publisher(String, cv.node_topic(cv.TOPIC_PROGRESS), cv.COMMAND_QOS)
+        self.pub_summary = node.create_publisher(String, cv.node_topic(cv.TOPIC_SUMMARY), cv.LATCHED_QOS)
         self.pub_diag = node.create_publisher(DiagnosticArray, cv.TOPIC_DIAGNOSTICS, cv.DIAGNOSTICS_QOS)
         self.iface = None
         self.t0 = time.monotonic()
+        self.windows: list[dict] = []  # from the progress events (a stopped run has no result)
+        self.n_windows = 0
+        self.last_kicks = None  # kicks after the last completed window iteration
+        self._last_log = time.monotonic()
+
+    def info(self, line: str) -> None:
+        self._last_log = time.monotonic()
+        self.node.get_logger().info(line)
 
     def diag(self, level: bytes, message: str, **values):
         msg = DiagnosticArray()
@@ -141,6 +197,12 @@ class DwCorrector:
         names = self.iface.layout.corrector_names
         return [names[first], names[last]]
 
+    def _counts(self) -> str:
+        it = self.iface
+        missed, rate = it.missed()
+        return (f"{it.pulses_used()} pulses used, {it.pulses_elapsed()} elapsed, {it.discarded} discarded, "
+                f"{missed} missed ({100 * rate:.2f} % missed-pulse rate)")
+
     def on_progress(self, ev) -> None:
         d = dataclasses.asdict(ev)
         d["corrector_names"] = self._names(ev.first_corrector, ev.last_corrector)
@@ -148,45 +210,99 @@ class DwCorrector:
         d["pulses_elapsed"] = self.iface.pulses_elapsed()
         d["elapsed_s"] = time.monotonic() - self.t0
         self.pub_progress.publish(String(data=json.dumps(cv.json_safe(d))))
-        self.node.get_logger().info(
+        self.windows.append({k: d[k] for k in ("window", "iteration", "pass_index", "method", "first_corrector",
+                                                "last_corrector", "residual_before", "residual_after",
+                                                "pulses_used")})
+        self.last_kicks = (np.array(ev.kicks_x), np.array(ev.kicks_y))
+        self.info(
             f"window {ev.window + 1}/{ev.n_windows} it {ev.iteration} ({ev.method}, correctors "
             f"{ev.first_corrector}-{ev.last_corrector}): rms {ev.residual_before * 1e6:.2f} -> "
             f"{ev.residual_after * 1e6:.2f} um, {ev.pulses_used} pulses")
 
-    def run(self, stop) -> tuple[int, dict]:
-        from clic_vacc.correction import run_correction
-        from clic_vacc_nodes.ros_machine import MachineTimeout, RosMachine
+    def _heartbeat(self, done: threading.Event) -> None:
+        """A line at least every HEARTBEAT_S while the correction runs."""
+        while not done.wait(1.0):
+            if self.iface is None or time.monotonic() - self._last_log < HEARTBEAT_S:
+                continue
+            w = self.windows[-1]["window"] + 2 if self.windows else 1
+            try:
+                self.info(f"working on window {w}/{self.n_windows}: {self._counts()}")
+            except Exception:  # noqa: BLE001 - shutting down
+                return
 
-        summary: dict = {"status": "error", "stopped": False, "method": self.settings.method,
-                         "response": self.settings.response, "settings": dataclasses.asdict(self.settings)}
-        rc = EXIT_ERROR
-        result = None
+    def _restore(self, summary: dict) -> None:
+        """After a stop: the kicks of the last completed iteration, the nominal
+        condition (waits without the stop check; a second signal aborts)."""
+        it = self.iface
+        it.stop = None
+        kx, ky = self.last_kicks if self.last_kicks is not None else self.start_kicks
         try:
-            self.iface = RosMachine(self.node, timeout_s=self.opts["timeout_s"])
-            self.t0 = time.monotonic()
-            self.diag(DiagnosticStatus.OK, "correction started", method=self.settings.method,
-                      response=self.settings.response)
-            result = run_correction(self.iface, self.settings, progress=self.on_progress, stop=stop)
-            summary.update(status="stopped" if result.stopped else "done", stopped=bool(result.stopped))
-            rc = EXIT_OK
-        except MachineTimeout as exc:
-            summary.update(status="timeout", error=str(exc))
-            rc = EXIT_TIMEOUT
-        except KeyboardInterrupt:
-            summary.update(status="aborted", stopped=True, error="aborted by a second signal")
-            rc = EXIT_OK
-        except Exception as exc:  # noqa: BLE001 - reported in the summary and on diagnostics
-            summary.update(error=f"{type(exc).__name__}: {exc}")
-            rc = EXIT_ERROR
+            it.finish_pending()  # a request the stop interrupted: its effect first
+            cx, cy = it.correctors()
+            if not (np.array_equal(cx, kx) and np.array_equal(cy, ky)):
+                it.set_correctors(x=kx, y=ky)
+            lay = it.layout
+            it.set_condition(bunch_population=lay.nominal_population, energy_offset=0.0, quad_scaling=(1.0, 1.0))
+            self.info("stopped: kicks of the last completed window iteration and the nominal condition restored")
+        except (KeyboardInterrupt, SystemExit):
+            raise
+        except Exception as exc:  # noqa: BLE001 - reported; the stop stands
+            summary["restore_error"] = f"{type(exc).__name__}: {exc}"
+            self.node.get_logger().error(f"stopped, but could not restore the last good state: {exc}")
+
+    def run(self, stop: threading.Event) -> tuple[int, dict]:
+        from clic_vacc.correction import run_correction, windows_for
+        from clic_vacc_nodes.ros_machine import ForeignChange, RosMachine, StopRequested
+
+        s = self.settings
+        summary: dict = {"status": "error", "stopped": False, "method": s.method,
+                         "response": s.response, "settings": dataclasses.asdict(s)}
+        result = None
+        failure: BaseException | None = None
+        beat_done = threading.Event()
+        beat = threading.Thread(target=self._heartbeat, args=(beat_done,), name="heartbeat", daemon=True)
+        beat.start()
+        try:
+            try:
+                self.iface = RosMachine(self.node, timeout_s=self.opts["timeout_s"], stop=stop.is_set,
+                                        log=self.info)
+                self.start_kicks = self.iface.correctors()
+                self.n_windows = len(windows_for(self.iface.layout, s)) * s.passes
+                self.t0 = time.monotonic()
+                self.diag(DiagnosticStatus.OK, "correction started", method=s.method, response=s.response)
+                self.info(f"correcting: {s.method}, {s.response} responses, {self.n_windows} window(s), "
+                          f"{s.pulses} pulse(s) per reading")
+                result = run_correction(self.iface, s, progress=self.on_progress, stop=stop.is_set)
+            except StopRequested as exc:
+                failure = exc
+                if self.iface is not None:
+                    self._restore(summary)
+            except ForeignChange as exc:
+                failure = exc
+                summary.update(foreign_change=exc.kind, cause=exc.cause)
+            except Exception as exc:  # noqa: BLE001 - reported in the summary and on diagnostics
+                failure = exc
+        except KeyboardInterrupt as exc:
+            failure = exc
+        finally:
+            beat_done.set()
+        status, rc = exit_status(failure, stopped=bool(result is not None and result.stopped))
+        summary.update(status=status, stopped=rc == EXIT_STOPPED)
+        if failure is not None and not isinstance(failure, StopRequested):
+            text = "aborted by a second signal" if isinstance(failure, KeyboardInterrupt) else (
+                str(failure) if status != "error" else f"{type(failure).__name__}: {failure}")
+            summary["error"] = text
         summary["elapsed_s"] = time.monotonic() - self.t0
         if self.iface is not None:
             kx, ky = self.iface.correctors()  # what the machine echoed as applied
+            missed, rate = self.iface.missed()
             summary.update(kicks_x=kx, kicks_y=ky, corrector_revision=self.iface.revision,
                            pulses_used=self.iface.pulses_used(), pulses_elapsed=self.iface.pulses_elapsed(),
-                           pulses_discarded=self.iface.discarded)
-        if result is not None:
-            summary.update(windows=result.windows, n_windows=len({w["window"] for w in result.windows}))
-        level = DiagnosticStatus.OK if rc == EXIT_OK else DiagnosticStatus.ERROR
+                           pulses_discarded=self.iface.discarded, pulses_missed=missed, missed_pulse_rate=rate)
+            self.info(f"{status}: {self._counts()}")
+        windows = result.windows if result is not None else self.windows
+        summary.update(windows=windows, n_windows=len({w["window"] for w in windows}))
+        level = DiagnosticStatus.OK if rc in (EXIT_OK, EXIT_STOPPED) else DiagnosticStatus.ERROR
         self.diag(level, f"correction {summary['status']}" + (f": {summary['error']}" if "error" in summary else ""))
         self.pub_summary.publish(String(data=json.dumps(cv.json_safe(summary))))
         return rc, summary
@@ -194,45 +310,32 @@ class DwCorrector:
 
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv if argv is None else argv)
-    rest = rclpy.utilities.remove_ros_args(argv)[1:]
-    if any(a in ("-h", "--help") for a in rest):
-        print(usage())
-        return EXIT_OK
-    if rest:
-        print(f"{NODE_NAME}: unexpected argument(s) {rest}\n\n{usage()}", file=sys.stderr)
-        return EXIT_PARAMS
-    rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
-    node = Node(NODE_NAME)
-    stopper = _Stopper(node)
-    stopper.install()
-    rc = EXIT_ERROR
-    corrector = None
-    try:
-        try:
-            settings, opts = settings_from_node(node)
-        except Exception as exc:  # noqa: BLE001 - rclpy parameter exceptions and ValueError
-            hint = " (write doubles with a decimal point, e.g. 100.0)" if "'DOUBLE'" in str(exc) else ""
-            print(f"{NODE_NAME}: bad parameters: {exc}{hint}", file=sys.stderr)
-            return EXIT_PARAMS
+    rc = split_args(NODE_NAME, argv, usage)
+    if rc is not None:
+        return rc
+
+    def body(session) -> int:
+        session.interrupted_rc = EXIT_STOPPED
+        # spun by RosMachine's own executor thread, not by the session
+        node = session.add(Node(NODE_NAME), spin=False)
+        node.get_logger().info("starting: reading parameters")
+        stopper = _Stopper(node)
+        stopper.install()
+        settings, opts = settings_from_node(node)
         corrector = DwCorrector(node, settings, opts)
-        rc, summary = corrector.run(stopper.event.is_set)
+        session.on_close(lambda: corrector.iface is not None and corrector.iface.close())
+        rc, summary = corrector.run(stopper.event)
+        session.interrupted_rc = rc  # a signal during the linger keeps the run's status
         print(f"{NODE_NAME}: {summary['status']} after {summary['elapsed_s']:.1f} s, "
               f"{summary.get('pulses_used', 0)} pulses used"
               + (f" ({summary['error']})" if "error" in summary else ""), flush=True)
         deadline = time.monotonic() + opts["linger_s"]
-        while time.monotonic() < deadline:  # a second signal ends this early
+        signals = stopper.count
+        while time.monotonic() < deadline and stopper.count == signals:  # a signal ends this early
             time.sleep(0.05)
-    except KeyboardInterrupt:
-        rc = EXIT_OK
-    finally:
-        if corrector is not None and corrector.iface is not None:
-            corrector.iface.close()
-        try:
-            node.destroy_node()
-        except Exception:  # noqa: BLE001
-            pass
-        rclpy.try_shutdown()
-    return rc
+        return rc
+
+    return run_main(NODE_NAME, argv, body, own_signals=True)
 
 
 if __name__ == "__main__":

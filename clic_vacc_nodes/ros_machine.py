@@ -14,20 +14,37 @@ diagnostics. Every blocking call waits for proof from the machine itself:
   (pulse id >= the first pulse under it, and newer than any pulse already
   used), pairing x and y by pulse id and discarding (and counting) any pulse
   whose state tag differs from what was set.
-* A rejection of one of its own requests on /diagnostics raises
-  `SettingError` at once; a silent machine raises `MachineTimeout` (a
-  `TimeoutError`) after ``timeout_s`` and reports it on /diagnostics.
 
+The matching itself is ROS-free (`clic_vacc.control.PulseMatcher`); this
+module adds the topics, the graph checks and the waits. A wait ends with:
+
+* `SettingError`: the machine rejected one of our requests (/diagnostics);
+* `ForeignChange`: the machine changed in a way we did not ask for, named:
+  a condition or corrector change by someone else (state tags, readback
+  kicks not ours), the corrector revision jumping or going back, pulse ids
+  going back (a restart), a second publisher on the BPM topics, or a second
+  node with the machine's name;
+* `MachineLost` (a `MachineTimeout`): the machine, once connected, has been
+  silent for ``timeout_s``;
+* `MachineTimeout` (a `TimeoutError`): a request not confirmed within
+  ``timeout_s``, or no pulse under the requested state for ``timeout_s``
+  (only such pulses count as progress: a stream of pulses under another
+  state cannot keep a wait alive);
+* `StopRequested`: the caller's ``stop()`` became true (checked at least
+  every 0.1 s), so a stop never waits for a window to finish.
+
+Every one but `StopRequested` is also reported as an ERROR on /diagnostics.
 The node's callbacks run in a background executor thread (started here
 unless the caller spins the node itself), so the blocking correction loop
-can run in the main thread.
+can run in the main thread. Topic names are relative to the node's
+namespace (`conversions.node_topic`), so ``-r __ns:=/m2`` talks to a machine
+under /m2.
 """
 from __future__ import annotations
 
 import json
 import threading
 import time
-from collections import OrderedDict
 from typing import Callable
 
 import numpy as np
@@ -39,16 +56,32 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from std_msgs.msg import Float64, Float64MultiArray, String
 
 from clic_vacc.config import parse_machine_document
+from clic_vacc.control import (DUPLICATE_NODE, SECOND_PUBLISHER, ForeignChange, PulseMatcher, WaitTimer,
+                               layout_limits)
 from clic_vacc.interface import Acquisition, DesignModel, MachineInterface, MachineState, average_readings
-from clic_vacc.machine import SettingError
+from clic_vacc.settings import (SettingError, check_energy_offset, check_kicks, check_population,
+                                check_quad_scaling)
 from clic_vacc_nodes import conversions as cv
+
+__all__ = ["DEFAULT_TIMEOUT_S", "ForeignChange", "MachineLost", "MachineTimeout", "RosMachine", "StopRequested"]
 
 DEFAULT_TIMEOUT_S = 10.0
 MAX_BUFFERED_PULSES = 512  # per plane; older unused pulses are dropped
+WAIT_POLL_S = 0.1  # longest sleep of a wait: how soon a stop request is seen
+GRAPH_CHECK_S = 1.0  # how often a wait looks at the ROS graph for a second machine
 
 
 class MachineTimeout(TimeoutError):
-    """The machine did not answer in time (silent, or never applied a request)."""
+    """The machine did not answer in time (never applied a request, or sent
+    no pulse under the requested state)."""
+
+
+class MachineLost(MachineTimeout):
+    """The machine, once connected, fell silent for timeout_s."""
+
+
+class StopRequested(Exception):
+    """The caller asked to stop (its stop() returned True) during a wait."""
 
 
 class RosMachine(MachineInterface):
@@ -56,42 +89,53 @@ class RosMachine(MachineInterface):
 
     :param node: the node to create publishers/subscriptions on.
     :param timeout_s: longest wait for the layout, a readback, a state change
-        or the next pulse before `MachineTimeout`.
+        or the next pulse under the requested state.
     :param spin: start a background executor thread spinning `node`.
         Pass False if the caller spins the node in another thread.
+    :param stop: optional callable; a wait raises `StopRequested` once it
+        returns True (set the attribute to None to finish a clean-up).
+    :param log: optional callable taking one line, for the phases
+        (connecting, connected) of a run.
     """
 
-    def __init__(self, node: Node, timeout_s: float = DEFAULT_TIMEOUT_S, spin: bool = True):
+    def __init__(self, node: Node, timeout_s: float = DEFAULT_TIMEOUT_S, spin: bool = True,
+                 stop: Callable[[], bool] | None = None, log: Callable[[str], None] | None = None):
         self.node = node
         self.timeout_s = float(timeout_s)
+        self.stop = stop
+        self.log = log or (lambda line: None)
         self._cond = threading.Condition()
         self._layout_doc: dict | None = None
         self._config_text: str | None = None
-        self._readback: tuple | None = None  # (revision, applied_at, x, y)
-        self._frames: dict[str, OrderedDict] = {"x": OrderedDict(), "y": OrderedDict()}
-        self._last_pulse = 0  # newest pulse id seen on either plane
+        self.matcher = PulseMatcher(max_buffered=MAX_BUFFERED_PULSES)
+        self._connected = False
+        self._machine_node: tuple[str, str] | None = None  # (name, namespace) of the BPM publisher
         self._last_msg_t = time.monotonic()
         self._rejections: list[tuple[float, str, str]] = []  # (monotonic time, topic, reason)
         # accounting
         self._acquired = 0
         self._requests = 0  # applied requests (setpoint or condition changes)
-        self.discarded = 0  # pulses dropped because their state tag was not the one set
-        self._first_pulse: int | None = None
+        self._pending = None  # confirmation of a request a stop interrupted (finish_pending)
 
-        self.pub_x = node.create_publisher(Float64MultiArray, cv.TOPIC_SETPOINT_X, cv.COMMAND_QOS)
-        self.pub_y = node.create_publisher(Float64MultiArray, cv.TOPIC_SETPOINT_Y, cv.COMMAND_QOS)
-        self.pub_pop = node.create_publisher(Float64, cv.TOPIC_POPULATION, cv.COMMAND_QOS)
-        self.pub_delta = node.create_publisher(Float64, cv.TOPIC_ENERGY_OFFSET, cv.COMMAND_QOS)
-        self.pub_quad = node.create_publisher(Float64MultiArray, cv.TOPIC_QUAD_SCALING, cv.COMMAND_QOS)
-        self.pub_diag = node.create_publisher(DiagnosticArray, cv.TOPIC_DIAGNOSTICS, cv.DIAGNOSTICS_QOS)
-        node.create_subscription(String, cv.TOPIC_LAYOUT, self._on_layout, cv.LATCHED_QOS)
-        node.create_subscription(String, cv.TOPIC_MACHINE_CONFIG, self._on_config, cv.LATCHED_QOS)
-        node.create_subscription(Float64MultiArray, cv.TOPIC_READBACK, self._on_readback, cv.LATCHED_QOS)
-        node.create_subscription(Float64MultiArray, cv.TOPIC_BPM_X, lambda m: self._on_bpm(m, "x"),
+        t = {k: cv.node_topic(k) for k in (cv.TOPIC_SETPOINT_X, cv.TOPIC_SETPOINT_Y, cv.TOPIC_POPULATION,
+                                             cv.TOPIC_ENERGY_OFFSET, cv.TOPIC_QUAD_SCALING, cv.TOPIC_LAYOUT,
+                                             cv.TOPIC_MACHINE_CONFIG, cv.TOPIC_READBACK, cv.TOPIC_BPM_X,
+                                             cv.TOPIC_BPM_Y, cv.TOPIC_DIAGNOSTICS)}
+        self.topics = {k: node.resolve_topic_name(v) for k, v in t.items()}
+        self.pub_x = node.create_publisher(Float64MultiArray, t[cv.TOPIC_SETPOINT_X], cv.COMMAND_QOS)
+        self.pub_y = node.create_publisher(Float64MultiArray, t[cv.TOPIC_SETPOINT_Y], cv.COMMAND_QOS)
+        self.pub_pop = node.create_publisher(Float64, t[cv.TOPIC_POPULATION], cv.COMMAND_QOS)
+        self.pub_delta = node.create_publisher(Float64, t[cv.TOPIC_ENERGY_OFFSET], cv.COMMAND_QOS)
+        self.pub_quad = node.create_publisher(Float64MultiArray, t[cv.TOPIC_QUAD_SCALING], cv.COMMAND_QOS)
+        self.pub_diag = node.create_publisher(DiagnosticArray, t[cv.TOPIC_DIAGNOSTICS], cv.DIAGNOSTICS_QOS)
+        node.create_subscription(String, t[cv.TOPIC_LAYOUT], self._on_layout, cv.LATCHED_QOS)
+        node.create_subscription(String, t[cv.TOPIC_MACHINE_CONFIG], self._on_config, cv.LATCHED_QOS)
+        node.create_subscription(Float64MultiArray, t[cv.TOPIC_READBACK], self._on_readback, cv.LATCHED_QOS)
+        node.create_subscription(Float64MultiArray, t[cv.TOPIC_BPM_X], lambda m: self._on_bpm(m, "x"),
                                  cv.STREAM_SUB_QOS)
-        node.create_subscription(Float64MultiArray, cv.TOPIC_BPM_Y, lambda m: self._on_bpm(m, "y"),
+        node.create_subscription(Float64MultiArray, t[cv.TOPIC_BPM_Y], lambda m: self._on_bpm(m, "y"),
                                  cv.STREAM_SUB_QOS)
-        node.create_subscription(DiagnosticArray, cv.TOPIC_DIAGNOSTICS, self._on_diag, cv.DIAGNOSTICS_QOS)
+        node.create_subscription(DiagnosticArray, t[cv.TOPIC_DIAGNOSTICS], self._on_diag, cv.DIAGNOSTICS_QOS)
 
         self._executor = None
         self._thread = None
@@ -108,28 +152,54 @@ class RosMachine(MachineInterface):
             raise
 
     def _connect(self) -> None:
-        self._wait(lambda: self._layout_doc is not None and self._config_text is not None
-                   and self._readback is not None,
-                   f"the layout ({cv.TOPIC_LAYOUT}), configuration ({cv.TOPIC_MACHINE_CONFIG}) and "
-                   f"readback ({cv.TOPIC_READBACK})")
+        m = self.matcher
+        self.log(f"waiting for the machine: {self.topics[cv.TOPIC_LAYOUT]}, "
+                 f"{self.topics[cv.TOPIC_MACHINE_CONFIG]}, {self.topics[cv.TOPIC_READBACK]} and the first pulse "
+                 f"on {self.topics[cv.TOPIC_BPM_X]} (timeout {self.timeout_s:g} s)")
+
+        def ready():
+            if self._layout_doc is None or self._config_text is None or m.readback is None or not m.newest:
+                return False
+            s = m.latest_state()  # the readback of the revision the pulses carry
+            return s is not None and m.readback[0] == s.corrector_revision
+
+        self._wait(ready, f"the layout ({self.topics[cv.TOPIC_LAYOUT]}), configuration "
+                          f"({self.topics[cv.TOPIC_MACHINE_CONFIG]}), readback ({self.topics[cv.TOPIC_READBACK]}) "
+                          f"and a first BPM pulse ({self.topics[cv.TOPIC_BPM_X]})")
+        t0 = time.monotonic()
         self.layout, self.latency_pulses = cv.layout_from_document(self._layout_doc)
+        self.limits = layout_limits(self.layout)
         cfg = parse_machine_document(yaml.safe_load(self._config_text), source=cv.TOPIC_MACHINE_CONFIG)
         self.model = DesignModel(cfg)
         lat = self.model.lattice
         if (lat.n_bpms, lat.n_quads) != (self.layout.n_bpms, self.layout.n_correctors):
             raise RuntimeError(f"configuration gives {lat.n_bpms} BPMs / {lat.n_quads} correctors, "
                                f"layout {self.layout.n_bpms} / {self.layout.n_correctors}")
-        rev, at, x, y = self._readback
-        if x.size != self.layout.n_correctors:
-            raise RuntimeError(f"readback has {x.size} correctors, layout {self.layout.n_correctors}")
-        self._revision, self._effective = rev, at
-        self._used_through = 0
-        # Current state: the latest BPM tag (the machine is the authority).
-        self._wait(lambda: self._last_pulse > 0, f"the first BPM pulse ({cv.TOPIC_BPM_X})")
-        self._target = self._latest_state()
-        self._revision = self._target.corrector_revision
-        self._effective = self._last_pulse
-        self._first_pulse = self._last_pulse
+        infos = self.node.get_publishers_info_by_topic(self.topics[cv.TOPIC_BPM_X])
+        if len(infos) == 1:
+            self._machine_node = (infos[0].node_name, infos[0].node_namespace)
+        with self._cond:
+            rev, at, x, y = m.readback
+            if x.size != self.layout.n_correctors:
+                raise RuntimeError(f"readback has {x.size} correctors, layout {self.layout.n_correctors}")
+            m.names = list(self.layout.corrector_names)
+            # Current state: the latest BPM tag (the machine is the authority).
+            self._target = m.latest_state()
+            self._revision = self._target.corrector_revision
+            self._effective = m.newest
+            m.clear_foreign()  # what came before we knew the state is history, not a change under us
+            m.settle(self._target, m.newest, kicks=(x, y))
+            self._connected = True
+        self._check_graph()
+        if m.foreign is not None:
+            self._report(DiagnosticStatus.ERROR, str(m.foreign), waiting_for="connection",
+                         foreign_change=m.foreign.kind)
+            raise m.foreign
+        who = f"{self._machine_node[1].rstrip('/')}/{self._machine_node[0]}" if self._machine_node else "?"
+        self.log(f"connected to the machine {who} ({cfg.name}): {self.layout.n_bpms} BPMs, "
+                 f"{self.layout.n_correctors} correctors, latency {self.latency_pulses} pulses, at pulse "
+                 f"{m.newest}, corrector revision {self._revision}; design model built in "
+                 f"{time.monotonic() - t0:.1f} s")
 
     # ------------------------------------------------------------ plumbing
     def _spin(self):
@@ -161,20 +231,14 @@ class RosMachine(MachineInterface):
     def _on_readback(self, msg: Float64MultiArray):
         rb = cv.decode_readback(msg)
         with self._cond:
-            if self._readback is None or rb[0] >= self._readback[0]:
-                self._readback = rb
+            self.matcher.add_readback(*rb)
             self._last_msg_t = time.monotonic()
             self._cond.notify_all()
 
     def _on_bpm(self, msg: Float64MultiArray, plane: str):
         f = cv.decode_bpm(msg)
         with self._cond:
-            buf = self._frames[plane]
-            buf[f.pulse_id] = f
-            while len(buf) > MAX_BUFFERED_PULSES:
-                buf.popitem(last=False)
-            if f.pulse_id > self._last_pulse:
-                self._last_pulse = f.pulse_id
+            self.matcher.add_frame(plane, f)
             self._last_msg_t = time.monotonic()
             self._cond.notify_all()
 
@@ -200,124 +264,199 @@ class RosMachine(MachineInterface):
         except Exception:  # noqa: BLE001 - shutting down
             pass
 
+    def _check_graph(self) -> None:
+        """A second publisher on the BPM topics, or a second node with the
+        machine's name: recorded in the matcher as a foreign change."""
+        for key in (cv.TOPIC_BPM_X, cv.TOPIC_BPM_Y):
+            topic = self.topics[key]
+            infos = self.node.get_publishers_info_by_topic(topic)
+            if len(infos) > 1:
+                nodes = sorted(f"{i.node_namespace.rstrip('/')}/{i.node_name}" for i in infos)
+                with self._cond:
+                    self.matcher.report(SECOND_PUBLISHER, f"a second publisher on {topic} (publishers: "
+                                                          f"{', '.join(nodes)}): another machine or a replay")
+                return
+        if self._machine_node is not None:
+            n = sum(1 for nn in self.node.get_node_names_and_namespaces() if nn == self._machine_node)
+            if n > 1:
+                name = f"{self._machine_node[1].rstrip('/')}/{self._machine_node[0]}"
+                with self._cond:
+                    self.matcher.report(DUPLICATE_NODE, f"{n} nodes named {name} in the graph: a second machine "
+                                                        f"(or a restart) under the same name")
+
     def _wait(self, ready: Callable[[], bool], what: str, since: float | None = None,
               topics: tuple[str, ...] = (), progress: Callable[[], int] | None = None) -> None:
         """Block until ready() (called under the lock).
 
         SettingError if the machine reports a rejection of one of `topics`
-        after `since`. MachineTimeout after timeout_s without progress:
-        without a `progress` counter, timeout_s in total (a request the
-        machine never applies); with one, timeout_s since it last grew (an
-        acquisition whose pulses stop coming).
+        after `since`; ForeignChange as soon as the matcher or the graph
+        shows one (once connected); StopRequested when stop() is true.
+        MachineLost when the connected machine has been silent for
+        timeout_s; MachineTimeout after timeout_s without progress: without
+        a `progress` counter, timeout_s in total (a request the machine
+        never applies); with one, timeout_s since it last grew.
         """
-        start = last_change = time.monotonic()
-        mark = progress() if progress else None
-        with self._cond:
-            while True:
+        start = time.monotonic()
+        timer = WaitTimer(self.timeout_s, start, progress() if progress else None)
+        next_graph = start + GRAPH_CHECK_S
+        m = self.matcher
+        discarded0, newest0 = m.discarded, m.newest
+        error: Exception | None = None
+        while error is None:
+            if self._connected and time.monotonic() >= next_graph:
+                self._check_graph()  # outside our lock: it asks the rmw
+                next_graph = time.monotonic() + GRAPH_CHECK_S
+            with self._cond:
+                if self.stop is not None and self.stop():
+                    raise StopRequested(f"stop requested while waiting for {what}")
+                if m.foreign is not None and self._connected:
+                    error = m.foreign
+                    break
                 for t, topic, reason in self._rejections if topics else ():
                     if t >= since and topic in topics:
                         raise SettingError(f"machine rejected {topic}: {reason}")
                 if ready():
                     return
                 now = time.monotonic()
-                if progress is not None and progress() != mark:
-                    mark, last_change = progress(), now
-                if now - last_change >= self.timeout_s:
-                    silent = now - self._last_msg_t
-                    why = (f"the machine has been silent for {silent:.1f} s" if silent >= self.timeout_s
-                           else f"the machine is running (last pulse id {self._last_pulse}) but did not deliver")
-                    text = f"timed out after {now - start:.1f} s waiting for {what}: {why}"
-                    break
-                self._cond.wait(timeout=min(0.2, self.timeout_s))
-        self._report(DiagnosticStatus.ERROR, text, waiting_for=what)
-        raise MachineTimeout(text)
-
-    def _latest_state(self) -> MachineState:
-        for plane in ("x", "y"):
-            buf = self._frames[plane]
-            if buf and next(reversed(buf)) == self._last_pulse:
-                return buf[self._last_pulse].state
-        return next(reversed(self._frames["x"].values())).state
+                silent = now - self._last_msg_t
+                if self._connected and silent >= self.timeout_s:
+                    error = MachineLost(f"machine lost: no message from it for {silent:.1f} s (last pulse id "
+                                        f"{m.newest}) while waiting for {what}")
+                elif timer.expired(now, progress() if progress else None):
+                    if not self._connected:
+                        why = (f"the machine has been silent for {silent:.1f} s" if silent >= self.timeout_s
+                               else "the machine sent part of it only")
+                    else:
+                        why = (f"the machine is running (pulses {newest0 + 1}..{m.newest} arrived, "
+                               f"{m.discarded - discarded0} discarded as not under the requested state) "
+                               f"but did not deliver")
+                    error = MachineTimeout(f"timed out after {now - start:.1f} s waiting for {what}: {why}")
+                else:
+                    self._cond.wait(timeout=WAIT_POLL_S)
+        kind = getattr(error, "kind", "")
+        self._report(DiagnosticStatus.ERROR, str(error), waiting_for=what,
+                     **({"foreign_change": kind} if kind else {}))
+        raise error
 
     # ------------------------------------------------------------ interface
     def correctors(self) -> tuple[np.ndarray, np.ndarray]:
         with self._cond:
-            _, _, x, y = self._readback
+            _, _, x, y = self.matcher.readback
             return x.copy(), y.copy()
 
     @property
     def revision(self) -> int:
         return self._revision
 
+    @property
+    def discarded(self) -> int:
+        """Pulses dropped because their state tag was not the one set."""
+        return self.matcher.discarded
+
+    def missed(self) -> tuple[int, float]:
+        """(pulses never received on a plane (the worse plane), as a fraction of those published)."""
+        with self._cond:
+            m = self.matcher
+            worst = max(m.missed.values())
+            plane = max(m.missed, key=m.missed.get)
+            total = worst + m.received[plane]
+            return worst, (worst / total if total else 0.0)
+
     def set_correctors(self, x=None, y=None) -> None:
-        n, limit = self.layout.n_correctors, self.layout.corrector_limit
-        want = {}
-        for plane, v in (("x", x), ("y", y)):
-            if v is not None:
-                try:
-                    want[plane] = cv.check_kicks(v, n, limit, f"corrector {plane}")
-                except ValueError as exc:
-                    raise SettingError(str(exc)) from None
+        want = {plane: check_kicks(self.limits, plane, v) for plane, v in (("x", x), ("y", y)) if v is not None}
         if not want:
             return
+        m = self.matcher
         with self._cond:
-            rev0 = self._readback[0]
+            rev0 = self._revision
+            m.begin_corrector_change(want)  # before the request can be applied
         since = time.monotonic()
         topics = []
         if "x" in want:
             self.pub_x.publish(cv.float_multi_array(want["x"], "corrector"))
-            topics.append(cv.TOPIC_SETPOINT_X)
+            topics.append(self.topics[cv.TOPIC_SETPOINT_X])
         if "y" in want:
             self.pub_y.publish(cv.float_multi_array(want["y"], "corrector"))
-            topics.append(cv.TOPIC_SETPOINT_Y)
+            topics.append(self.topics[cv.TOPIC_SETPOINT_Y])
+        self._confirm(self._confirm_correctors, rev0, want, since, tuple(topics))
+
+    def _confirm(self, confirm, *args) -> None:
+        """Wait for a published request to take effect; if a stop interrupts
+        the wait, keep it for `finish_pending` (the machine applies it anyway)."""
+        try:
+            confirm(*args)
+        except StopRequested:
+            self._pending = lambda: confirm(*args)
+            raise
+        self._requests += 1
+
+    def finish_pending(self) -> None:
+        """Wait (again) for a request whose wait a stop interrupted, so the
+        machine's state is known before anything else is asked of it."""
+        pending, self._pending = self._pending, None
+        if pending is not None:
+            pending()
+            self._requests += 1
+
+    def _confirm_correctors(self, rev0: int, want: dict, since: float, topics: tuple[str, ...]) -> None:
+        m = self.matcher
+        echo: list[tuple[int, int]] = []
 
         def echoed():
-            rev, _, rx, ry = self._readback
-            return rev > rev0 and all(np.array_equal(r, want[p]) for p, r in (("x", rx), ("y", ry)) if p in want)
+            r = m.echoed(rev0, want)
+            if r is not None:
+                echo.append(r)
+            return r is not None
 
-        self._wait(echoed, f"the readback to echo the corrector setpoint (revision > {rev0})", since, tuple(topics))
+        self._wait(echoed, f"the readback to echo the corrector setpoint (revision > {rev0})", since, topics)
+        rev, at = echo[-1]
         with self._cond:
-            rev, at = self._readback[0], self._readback[1]
-        self._revision, self._effective = rev, at
-        self._target = MachineState(self._target.bunch_population, self._target.energy_offset,
-                                    self._target.quad_scale_f, self._target.quad_scale_d, rev)
-        self._requests += 1
+            _, _, kx, ky = m.readback
+            self._revision, self._effective = rev, at
+            self._target = MachineState(self._target.bunch_population, self._target.energy_offset,
+                                        self._target.quad_scale_f, self._target.quad_scale_d, rev)
+            m.settle(self._target, at, kicks=(kx, ky))
 
     def set_condition(self, bunch_population=None, energy_offset=None, quad_scaling=None) -> None:
         t = self._target
-        pop = t.bunch_population if bunch_population is None else float(bunch_population)
-        delta = t.energy_offset if energy_offset is None else float(energy_offset)
-        sf, sd = (t.quad_scale_f, t.quad_scale_d) if quad_scaling is None else (float(quad_scaling[0]),
-                                                                                 float(quad_scaling[1]))
+        pop = t.bunch_population if bunch_population is None else check_population(self.limits, bunch_population)
+        delta = t.energy_offset if energy_offset is None else check_energy_offset(self.limits, energy_offset)[0]
+        sf, sd = (t.quad_scale_f, t.quad_scale_d) if quad_scaling is None else \
+            check_quad_scaling(self.limits, *quad_scaling)
         target = MachineState(pop, delta, sf, sd, self._revision)
         if target == t:
             return  # the machine already runs (and its readings are tagged) with this state
+        m = self.matcher
         with self._cond:
-            before = self._last_pulse
+            before = m.newest
+            m.begin_condition_change(target)  # before the request can be applied
         since = time.monotonic()
         topics = []
         if pop != t.bunch_population:
             self.pub_pop.publish(Float64(data=pop))
-            topics.append(cv.TOPIC_POPULATION)
+            topics.append(self.topics[cv.TOPIC_POPULATION])
         if delta != t.energy_offset:
             self.pub_delta.publish(Float64(data=delta))
-            topics.append(cv.TOPIC_ENERGY_OFFSET)
+            topics.append(self.topics[cv.TOPIC_ENERGY_OFFSET])
         if (sf, sd) != (t.quad_scale_f, t.quad_scale_d):
             self.pub_quad.publish(cv.float_multi_array([sf, sd], "scale_f+scale_d"))
-            topics.append(cv.TOPIC_QUAD_SCALING)
-        found = []
+            topics.append(self.topics[cv.TOPIC_QUAD_SCALING])
+        self._confirm(self._confirm_condition, target, before, since, tuple(topics))
+
+    def _confirm_condition(self, target: MachineState, before: int, since: float, topics: tuple[str, ...]) -> None:
+        m = self.matcher
+        found: list[int] = []
 
         def tagged():
-            for plane in ("x", "y"):
-                for pid, f in self._frames[plane].items():
-                    if pid > before and f.state == target:
-                        found.append(pid)
-                        return True
-            return False
+            pid = m.first_tagged(target, before)
+            if pid is not None:
+                found.append(pid)
+            return pid is not None
 
-        self._wait(tagged, f"BPM readings tagged with {target}", since, tuple(topics))
-        self._target, self._effective = target, min(found)
-        self._requests += 1
+        self._wait(tagged, f"BPM readings tagged with {target}", since, topics)
+        with self._cond:
+            self._target, self._effective = target, found[-1]
+            m.settle(target, found[-1])
 
     def state(self) -> MachineState:
         return self._target
@@ -330,38 +469,16 @@ class RosMachine(MachineInterface):
         """
         if n_pulses < 1:
             raise ValueError("n_pulses must be >= 1")
-        first = max(self._effective, self._used_through + 1)
+        m = self.matcher
+        first = max(self._effective, m.used_through + 1)
         target = self._target
         taken: list[int] = []
         counted: set[int] = set()
-
-        def collect():
-            bx, by = self._frames["x"], self._frames["y"]
-            for pid in list(bx):
-                if pid < first or pid in counted or len(taken) >= n_pulses:
-                    continue
-                fy = by.get(pid)
-                if fy is None:
-                    continue  # its y message not here (yet)
-                counted.add(pid)
-                if bx[pid].state == target and fy.state == target:
-                    taken.append(pid)
-                else:
-                    self.discarded += 1
-            return len(taken) >= n_pulses
-
-        self._wait(collect, f"{n_pulses} pulses under {target} (from pulse {first})",
-                   progress=lambda: len(counted))
+        self._wait(lambda: m.collect(n_pulses, first, target, taken, counted),
+                   f"{n_pulses} pulses under {target} (from pulse {first})", progress=lambda: len(taken))
         with self._cond:
             taken.sort()
-            xs = [self._frames["x"][p].readings for p in taken]
-            ys = [self._frames["y"][p].readings for p in taken]
-            # pulses older than those used are never needed again
-            for plane in ("x", "y"):
-                buf = self._frames[plane]
-                while buf and next(iter(buf)) <= taken[-1]:
-                    buf.popitem(last=False)
-        self._used_through = taken[-1]
+            xs, ys = m.readings(taken)
         valid = np.all(np.isfinite(xs), axis=0) & np.all(np.isfinite(ys), axis=0)
         self._acquired += n_pulses
         return average_readings(xs, ys, valid, target, taken)
@@ -376,4 +493,5 @@ class RosMachine(MachineInterface):
     def pulses_elapsed(self) -> int:
         """Machine pulses since this interface connected (wall-clock cost)."""
         with self._cond:
-            return self._last_pulse - (self._first_pulse or self._last_pulse)
+            m = self.matcher
+            return max(0, m.newest - (m.first_seen or m.newest))
