@@ -14,6 +14,7 @@ clean SIGINT shutdown.
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -46,6 +47,9 @@ LATENCY = 3
 SEED = 1
 PROFILE_EVERY = 10
 SHORT_FINAL_ENERGY = 20e9  # eV: ~150 m of machine A
+# Machines on a freshly leased domain have nobody to find: they look at the
+# graph briefly instead of the default 3 s (the refusal test uses the default).
+QUICK_START = {"startup_check_s": 0.2}
 
 
 # --------------------------------------------------------------- helpers
@@ -138,6 +142,12 @@ class Listener:
         with self.cond:
             return list(self.msgs[topic])
 
+    def clear(self, *topics):
+        """Forget the messages received so far (of `topics`, default all)."""
+        with self.cond:
+            for t in topics or list(self.msgs):
+                self.msgs[t].clear()
+
     def close(self):
         self.executor.shutdown(timeout_sec=1.0)
         self.node.destroy_node()
@@ -169,55 +179,67 @@ def bpm_frames(listener, topic):
     return [cv.decode_bpm(m) for m in listener.snapshot(topic)]
 
 
-# --------------------------------------------------------------- fixtures
-@pytest.fixture(scope="module")
-def machine_run(tmp_path_factory):
-    """A running linac_sim and a late-joining listener subscribed to everything."""
-    tmp = tmp_path_factory.mktemp("linac_sim_node")
-    machine_yaml = write_short_machine(tmp)
+ALL_MACHINE_TOPICS = [
+    (cv.TOPIC_LAYOUT, String, cv.LATCHED_QOS), (cv.TOPIC_MACHINE_CONFIG, String, cv.LATCHED_QOS),
+    (cv.TOPIC_READBACK, Float64MultiArray, cv.LATCHED_QOS),
+    (cv.TOPIC_BPM_X, Float64MultiArray, cv.STREAM_SUB_QOS),
+    (cv.TOPIC_BPM_Y, Float64MultiArray, cv.STREAM_SUB_QOS),
+    (cv.TOPIC_TRUTH_EMITTANCE, Float64MultiArray, cv.STREAM_SUB_QOS),
+    (cv.TOPIC_TRUTH_PROFILE, Float64MultiArray, cv.STREAM_SUB_QOS),
+    (cv.TOPIC_DIAGNOSTICS, DiagnosticArray, cv.DIAGNOSTICS_QOS),
+]
+CORRECTION_TOPICS = [(cv.TOPIC_SUMMARY, String, cv.LATCHED_QOS), (cv.TOPIC_PROGRESS, String, cv.COMMAND_QOS)]
+
+
+def add_request_publishers(listener):
+    """listener.pubs: one publisher per machine request topic, matched."""
+    listener.pubs = {
+        "x": listener.publisher(cv.TOPIC_SETPOINT_X, Float64MultiArray, cv.COMMAND_QOS),
+        "y": listener.publisher(cv.TOPIC_SETPOINT_Y, Float64MultiArray, cv.COMMAND_QOS),
+        "named": listener.publisher(cv.TOPIC_SETPOINT_NAMED, JointState, cv.COMMAND_QOS),
+        "population": listener.publisher(cv.TOPIC_POPULATION, Float64, cv.COMMAND_QOS),
+        "delta": listener.publisher(cv.TOPIC_ENERGY_OFFSET, Float64, cv.COMMAND_QOS),
+        "quad": listener.publisher(cv.TOPIC_QUAD_SCALING, Float64MultiArray, cv.COMMAND_QOS),
+    }
+    for pub in listener.pubs.values():
+        listener.wait_subscribers(pub)
+
+
+@contextlib.contextmanager
+def running_machine(tmp: Path, params: dict, listen=(), name: str = "test_listener", keep: int = 5000,
+                    late_join: bool = False, allow_module_fallback: bool = True, log_name: str = "linac_sim.log"):
+    """A linac_sim process (started like `ros2 run`) on a leased ROS domain
+    and a test Listener subscribed to `listen` (+ /clic/bpm/y), once the
+    machine pulses. late_join: the listener joins only after the machine
+    has pulsed, so latched topics must come through transient_local.
+
+    Yields a dict (proc, listener, env, domain_id, tmp); at the end stops the
+    machine with SIGINT and asserts a clean exit (0, no traceback)."""
     with ros_helpers.DomainLease() as domain_id:
         env = ros_helpers.base_env()
         env["ROS_DOMAIN_ID"] = str(domain_id)
         env["ROS_LOG_DIR"] = str(tmp / "ros_log")
-        cmd = node_command("linac_sim", dict(machine=str(machine_yaml), seed=SEED, rate_hz=RATE_HZ,
-                                             latency_pulses=LATENCY, truth_profile_every=PROFILE_EVERY))
-        proc = start_process(cmd, env, tmp, "linac_sim.log")
+        proc = start_process(node_command("linac_sim", QUICK_START | params, allow_module_fallback), env, tmp,
+                             log_name)
         listener = None
         try:
-            # Join late: layout, configuration and readback must come through
-            # transient_local. Wait until the machine is pulsing first.
-            probe = Listener(domain_id, "probe")
-            probe.subscribe(cv.TOPIC_BPM_X, Float64MultiArray, cv.STREAM_SUB_QOS)
-            try:
-                probe.wait_for(lambda: probe.latest(cv.TOPIC_BPM_X), 120, "the first BPM pulse")
-            finally:
-                probe.close()
-            time.sleep(0.5)
-            listener = Listener(domain_id)
-            for topic, typ, qos in [
-                (cv.TOPIC_LAYOUT, String, cv.LATCHED_QOS), (cv.TOPIC_MACHINE_CONFIG, String, cv.LATCHED_QOS),
-                (cv.TOPIC_READBACK, Float64MultiArray, cv.LATCHED_QOS),
-                (cv.TOPIC_BPM_X, Float64MultiArray, cv.STREAM_SUB_QOS),
-                (cv.TOPIC_BPM_Y, Float64MultiArray, cv.STREAM_SUB_QOS),
-                (cv.TOPIC_TRUTH_EMITTANCE, Float64MultiArray, cv.STREAM_SUB_QOS),
-                (cv.TOPIC_TRUTH_PROFILE, Float64MultiArray, cv.STREAM_SUB_QOS),
-                (cv.TOPIC_DIAGNOSTICS, DiagnosticArray, cv.DIAGNOSTICS_QOS),
-            ]:
-                listener.subscribe(topic, typ, qos)
-            listener.pubs = {  # type: ignore[attr-defined]
-                "x": listener.publisher(cv.TOPIC_SETPOINT_X, Float64MultiArray, cv.COMMAND_QOS),
-                "y": listener.publisher(cv.TOPIC_SETPOINT_Y, Float64MultiArray, cv.COMMAND_QOS),
-                "named": listener.publisher(cv.TOPIC_SETPOINT_NAMED, JointState, cv.COMMAND_QOS),
-                "population": listener.publisher(cv.TOPIC_POPULATION, Float64, cv.COMMAND_QOS),
-                "delta": listener.publisher(cv.TOPIC_ENERGY_OFFSET, Float64, cv.COMMAND_QOS),
-                "quad": listener.publisher(cv.TOPIC_QUAD_SCALING, Float64MultiArray, cv.COMMAND_QOS),
-            }
-            for pub in listener.pubs.values():
-                listener.wait_subscribers(pub)
-            listener.wait_for(lambda: len(listener.snapshot(cv.TOPIC_BPM_Y)) > 5, 30, "BPM pulses")
-            # /diagnostics is volatile: make sure it is matched (1 Hz status) before any test
-            listener.wait_for(lambda: listener.snapshot(cv.TOPIC_DIAGNOSTICS), 30, "the machine's status")
-            yield dict(listener=listener, proc=proc, machine_yaml=machine_yaml, tmp=tmp, domain_id=domain_id)
+            if late_join:
+                probe = Listener(domain_id, "probe")
+                probe.subscribe(cv.TOPIC_BPM_X, Float64MultiArray, cv.STREAM_SUB_QOS)
+                try:
+                    probe.wait_for(lambda: probe.latest(cv.TOPIC_BPM_X), 120, "the first BPM pulse")
+                finally:
+                    probe.close()
+                time.sleep(0.5)  # the latched messages are old news by now
+            listener = Listener(domain_id, name)
+            topics = list(listen)
+            if not any(t == cv.TOPIC_BPM_Y for t, _, _ in topics):
+                topics.append((cv.TOPIC_BPM_Y, Float64MultiArray, cv.STREAM_SUB_QOS))
+            for topic, typ, qos in topics:
+                listener.subscribe(topic, typ, qos, keep=keep)
+            listener.wait_for(lambda: listener.latest(cv.TOPIC_BPM_Y), 120,
+                              f"the machine's first pulse (log: {proc.log_path})")
+            yield dict(proc=proc, listener=listener, env=env, domain_id=domain_id, tmp=tmp)
         finally:
             if listener is not None:
                 listener.close()
@@ -225,6 +247,23 @@ def machine_run(tmp_path_factory):
             log = proc.log_path.read_text()
             assert rc == 0, f"linac_sim exit {rc}\n{log[-3000:]}"
             assert "Traceback" not in log, log[-3000:]
+
+
+# --------------------------------------------------------------- fixtures
+@pytest.fixture(scope="module")
+def machine_run(tmp_path_factory):
+    """A running linac_sim and a late-joining listener subscribed to everything."""
+    tmp = tmp_path_factory.mktemp("linac_sim_node")
+    machine_yaml = write_short_machine(tmp)
+    params = dict(machine=str(machine_yaml), seed=SEED, rate_hz=RATE_HZ, latency_pulses=LATENCY,
+                  truth_profile_every=PROFILE_EVERY)
+    with running_machine(tmp, params, ALL_MACHINE_TOPICS + CORRECTION_TOPICS, late_join=True) as run:
+        listener = run["listener"]
+        add_request_publishers(listener)
+        listener.wait_for(lambda: len(listener.snapshot(cv.TOPIC_BPM_Y)) > 5, 30, "BPM pulses")
+        # /diagnostics is volatile: make sure it is matched (1 Hz status) before any test
+        listener.wait_for(lambda: listener.snapshot(cv.TOPIC_DIAGNOSTICS), 30, "the machine's status")
+        yield run | dict(machine_yaml=machine_yaml)
 
 
 @pytest.fixture(scope="module")
@@ -446,9 +485,10 @@ def _bad_inputs(layout):
         ("inf kick", "x", cv.float_multi_array(inf_arr), cv.TOPIC_SETPOINT_X, "inf"),
         ("wrong length", "y", cv.float_multi_array(np.zeros(m - 1)), cv.TOPIC_SETPOINT_Y, "expected"),
         ("beyond limit", "x", cv.float_multi_array(over), cv.TOPIC_SETPOINT_X, "limit"),
-        ("negative charge", "population", Float64(data=-nominal), cv.TOPIC_POPULATION, "> 0"),
+        ("negative charge", "population", Float64(data=-nominal), cv.TOPIC_POPULATION, f"got {-nominal!r}"),
         ("NaN charge", "population", Float64(data=math.nan), cv.TOPIC_POPULATION, "nan"),
-        ("charge beyond limit", "population", Float64(data=5 * nominal), cv.TOPIC_POPULATION, "limit"),
+        ("charge beyond limit", "population", Float64(data=5 * nominal), cv.TOPIC_POPULATION,
+         f"must be in (0, {2 * nominal!r}]"),
         ("energy offset too big", "delta", Float64(data=0.5), cv.TOPIC_ENERGY_OFFSET, "0.1"),
         ("quad scaling length", "quad", cv.float_multi_array([1.0]), cv.TOPIC_QUAD_SCALING, "expected 2"),
         ("quad scaling NaN", "quad", cv.float_multi_array([1.0, math.nan]), cv.TOPIC_QUAD_SCALING, "nan"),
@@ -496,24 +536,267 @@ def test_sigint_and_max_pulses_stop_cleanly(machine_run, tmp_path, repo_root):
     """A second machine on its own domain, from config/linac_sim.yaml:
     max_pulses ends it with status 0; another one is stopped by SIGINT with
     status 0 and no traceback."""
+    y = str(machine_run["machine_yaml"])
     with ros_helpers.DomainLease() as domain_id:
         env = ros_helpers.base_env()
         env["ROS_DOMAIN_ID"] = str(domain_id)
         env["ROS_LOG_DIR"] = str(tmp_path / "ros_log")
-        y = str(machine_run["machine_yaml"])
-        done = subprocess.run(node_command("linac_sim", dict(machine=y, rate_hz=0.0, max_pulses=50),
+        done = subprocess.run(node_command("linac_sim", dict(machine=y, rate_hz=0.0, max_pulses=50, **QUICK_START),
                                            params_file=repo_root / "config" / "linac_sim.yaml"),
                               env=env, cwd=tmp_path, capture_output=True, text=True, timeout=180)
         assert done.returncode == 0, done.stdout + done.stderr
         assert "stopped after 50 pulses" in done.stdout
-        proc = start_process(node_command("linac_sim", dict(machine=y, rate_hz=20.0)), env, tmp_path, "sig.log")
-        deadline = time.monotonic() + 120
-        while "machine A-short" not in proc.log_path.read_text():
-            assert proc.poll() is None and time.monotonic() < deadline, proc.log_path.read_text()
-            time.sleep(0.2)
-        time.sleep(0.5)
-        rc = stop_process(proc)
-        log = proc.log_path.read_text()
-        assert rc == 0, log
-        assert "Traceback" not in log and "terminate called" not in log, log
-        assert "stopped after" in log
+    with running_machine(tmp_path, dict(machine=y, rate_hz=20.0), log_name="sig.log"):
+        pass  # pulsing: now SIGINT (running_machine asserts status 0 and no traceback)
+    log = (tmp_path / "sig.log").read_text()
+    assert "terminate called" not in log and "stopped after" in log, log
+
+
+# ------------------------------------------------------- reliability (issue 8)
+def _diag_statuses(lis, name, level=None):
+    return [(st, {v.key: v.value for v in st.values}) for a in lis.snapshot(cv.TOPIC_DIAGNOSTICS)
+            for st in a.status if st.name == name and (level is None or st.level == level)]
+
+
+def test_rejection_texts_keep_the_offending_digits(machine_run, layout):
+    lis = machine_run["listener"]
+    lim = layout["corrector_limit"]
+    over = np.zeros(len(layout["corrector_names"]))
+    over[5] = lim * (1 + 1e-12)
+    for pub, msg, text in [
+            ("delta", Float64(data=0.1000001), "energy offset 0.1000001 beyond |delta| <= 0.1"),
+            ("x", cv.float_multi_array(over), f"{float(over[5])!r} rad at index 5 beyond the limit of {lim!r} rad"),
+            ("quad", cv.float_multi_array([1.0, 0.4999999]), "[1.0, 0.4999999]")]:
+        n0 = len(_errors(lis))
+        lis.pubs[pub].publish(msg)
+        new = lis.wait_for(lambda: _errors(lis)[n0:], 10, f"the rejection of {msg}")
+        assert text in new[0][0], (text, new[0][0])
+
+
+def test_joint_state_positions_without_names_is_an_error(machine_run):
+    """Contract: a JointState with positions but no names is an ERROR; only
+    an empty one (nothing asked) is a WARN."""
+    lis = machine_run["listener"]
+    for names, pos, level, text in [([], [1e-6, 2e-6], DiagnosticStatus.ERROR, "2 positions but no names"),
+                                    ([], [], DiagnosticStatus.WARN, "empty setpoint")]:
+        n0 = len(_diag_statuses(lis, "linac_sim/input"))
+        js = JointState()
+        js.name, js.position = names, pos
+        lis.pubs["named"].publish(js)
+        st, kv = lis.wait_for(lambda: _diag_statuses(lis, "linac_sim/input")[n0:], 10, "a rejection")[0]
+        assert st.level == level and text in st.message and kv["topic"] == cv.TOPIC_SETPOINT_NAMED, st
+
+
+def test_parameters_outside_their_ranges_are_refused(machine_run, tmp_path):
+    """At start (both nodes: exit 2 with the reason) and at run time (the
+    parameters are read only: refused with the reason, value kept)."""
+    from rclpy.parameter import Parameter
+    from rclpy.parameter_client import AsyncParameterClient
+
+    env = ros_helpers.base_env() | {"ROS_DOMAIN_ID": "0"}  # refused before any ROS traffic
+    for exe, param, text in [("linac_sim", "rate_hz:=-5.0", "rate_hz out of range"),
+                             ("dw_corrector", "gain:=2.0", "gain out of range")]:
+        p = subprocess.run(node_command(exe, {}) + ["-p", param], env=env, cwd=tmp_path, capture_output=True,
+                           text=True, timeout=120)
+        assert p.returncode == 2 and "bad parameters" in p.stderr and text in p.stderr, (exe, p.stderr)
+        assert "Traceback" not in p.stderr
+    lis = machine_run["listener"]
+    client = AsyncParameterClient(lis.node, "linac_sim")
+    assert client.wait_for_services(10.0)
+    result = client.set_parameters([Parameter("rate_hz", value=5.0e6)])
+    lis.wait_for(result.done, 10, "the set_parameters answer")
+    answer = result.result().results[0]
+    assert not answer.successful and "read-only" in answer.reason, answer
+    got = client.get_parameters(["rate_hz"])
+    lis.wait_for(got.done, 10, "the get_parameters answer")
+    assert got.result().values[0].double_value == RATE_HZ
+
+
+def test_a_second_machine_is_refused_one_under_another_namespace_runs(machine_run):
+    """Two machines in one domain: one on the same topics exits 3 with the
+    reason; one under /m2 runs beside it (its topics are /m2/clic/...)."""
+    lis, tmp = machine_run["listener"], machine_run["tmp"]
+    env = ros_helpers.base_env() | {"ROS_DOMAIN_ID": str(machine_run["domain_id"]),
+                                    "ROS_LOG_DIR": str(tmp / "ros_log")}
+    params = dict(machine=str(machine_run["machine_yaml"]), rate_hz=20.0)  # the default startup_check_s
+    same = start_process(node_command("linac_sim", params), env, tmp, "second_same.log")
+    other = start_process(node_command("linac_sim", params) + ["-r", "__ns:=/m2"], env, tmp, "second_m2.log")
+    try:
+        lis.subscribe("/m2/clic/bpm/y", Float64MultiArray, cv.STREAM_SUB_QOS)
+        lis.wait_for(lambda: lis.latest("/m2/clic/bpm/y"), 60, "pulses of the machine under /m2")
+        assert same.wait(60) == 3
+        log = same.log_path.read_text()
+        assert "refusing to start" in log and "other publisher(s) on /clic/bpm/x (nodes ['/linac_sim'])" in log, log
+        assert "Traceback" not in log
+        assert other.poll() is None
+        shared = [st.message for st, _ in _diag_statuses(lis, "linac_sim/machine", DiagnosticStatus.ERROR)]
+        assert not shared, shared  # different topics: nobody shares
+    finally:
+        stop_process(same)
+        assert stop_process(other) == 0, other.log_path.read_text()
+    assert "Traceback" not in other.log_path.read_text()
+
+
+def test_dw_corrector_stops_on_a_foreign_condition_change(machine_run, layout):
+    """Issue 8: one bunch population request from outside during a correction
+    (`ros2 topic pub --once /clic/beam/bunch_population std_msgs/msg/Float64
+    "{data: 5.0e9}"`) used to make dw_corrector discard every pulse for ever.
+    Now it stops at once with exit status 5, names the change in its log,
+    summary and an ERROR on /diagnostics."""
+    lis, tmp = machine_run["listener"], machine_run["tmp"]
+    env = ros_helpers.base_env() | {"ROS_DOMAIN_ID": str(machine_run["domain_id"]),
+                                    "ROS_LOG_DIR": str(tmp / "ros_log")}
+    rev0, _, x0, y0 = _readback(lis)
+    lis.clear(cv.TOPIC_SUMMARY, cv.TOPIC_PROGRESS)
+    dw = start_process(node_command("dw_corrector", dict(timeout_s=10.0, linger_s=0.5)), env, tmp,
+                       "dw_foreign.log")
+    try:
+        lis.wait_for(lambda: lis.latest(cv.TOPIC_PROGRESS), 120, f"the first progress message ({dw.log_path})")
+        t = time.monotonic()
+        lis.pubs["population"].publish(Float64(data=5.0e9))
+        rc = dw.wait(60)
+        detected_after = time.monotonic() - t
+    finally:
+        stop_process(dw)
+    log = dw.log_path.read_text()
+    try:
+        assert rc == 5, log
+        assert detected_after < 5.0, (detected_after, log)  # found, not timed out (timeout_s 10)
+        cause = "bunch population changed to 5000000000.0 particles at pulse"
+        assert cause in log and "Traceback" not in log, log
+        s = json.loads(lis.wait_for(lambda: lis.latest(cv.TOPIC_SUMMARY), 10, "summary").data)
+        assert s["status"] == "foreign_change" and s["foreign_change"] == "condition changed", s
+        assert cause in s["cause"] and s["stopped"] is False
+        errors = [(st.message, kv) for st, kv in _diag_statuses(lis, "dw_corrector/ros_machine", DiagnosticStatus.ERROR)]
+        assert any(cause in m and kv.get("foreign_change") == "condition changed" for m, kv in errors), errors
+    finally:  # the machine as the other tests expect it
+        lis.pubs["population"].publish(Float64(data=layout["nominal_bunch_population"]))
+        lis.pubs["delta"].publish(Float64(data=0.0))
+        lis.pubs["quad"].publish(cv.float_multi_array([1.0, 1.0]))
+        lis.pubs["x"].publish(cv.float_multi_array(x0))
+        lis.pubs["y"].publish(cv.float_multi_array(y0))
+        lis.wait_for(lambda: (lambda r, st: np.array_equal(r[2], x0) and np.array_equal(r[3], y0) and
+                              (st.bunch_population, st.energy_offset, st.quad_scale_f, st.quad_scale_d) ==
+                              (layout["nominal_bunch_population"], 0.0, 1.0, 1.0))(
+            cv.decode_readback(lis.latest(cv.TOPIC_READBACK)), _last_frame(lis).state), 10, "the machine restored")
+
+
+def test_ros_machine_names_foreign_correctors_second_publisher_and_node_name(machine_run, layout):
+    """RosMachine (in process) on the running machine: a corrector change by
+    someone else, a second publisher on /clic/bpm/x and a second node named
+    /linac_sim are each a ForeignChange naming the cause; the machine itself
+    reports the shared topics as an ERROR on /diagnostics."""
+    from clic_vacc.control import DUPLICATE_NODE, FOREIGN_CORRECTOR, SECOND_PUBLISHER
+    from clic_vacc_nodes.ros_machine import ForeignChange, RosMachine
+
+    lis, domain = machine_run["listener"], machine_run["domain_id"]
+    op = Listener(domain, "operator")
+    intruders = []
+    try:
+        def fresh_interface(name):
+            node = rclpy.create_node(name, context=op.context)
+            op.executor.add_node(node)
+            return RosMachine(node, timeout_s=10.0, spin=False)
+
+        rm = fresh_interface("op1")
+        assert rm.acquire(2).n_pulses == 2
+        rev0, _, x0, y0 = _readback(lis)
+        y = y0.copy()
+        y[3] += 1e-6
+        lis.pubs["y"].publish(cv.float_multi_array(y))
+        with pytest.raises(ForeignChange) as info:
+            rm.acquire(1000)
+        assert info.value.kind == FOREIGN_CORRECTOR and "kicks not ours" in info.value.cause, info.value.cause
+        lis.pubs["y"].publish(cv.float_multi_array(y0))
+        _wait_readback_rev(lis, rev0 + 2)
+
+        def replay_like(ctx):
+            node = rclpy.create_node("replay_like", context=ctx)
+            node.create_publisher(Float64MultiArray, cv.TOPIC_BPM_X, cv.STREAM_QOS)
+            return node
+
+        for kind, make, text in [
+                (SECOND_PUBLISHER, replay_like, "a second publisher on /clic/bpm/x"),
+                (DUPLICATE_NODE, lambda ctx: rclpy.create_node("linac_sim", context=ctx),
+                 "2 nodes named /linac_sim in the graph")]:
+            rm = fresh_interface(f"op_{kind.replace(' ', '_')}")
+            n0 = len(_diag_statuses(lis, "linac_sim/machine", DiagnosticStatus.ERROR))
+            intruder = Listener(domain, "intruder")
+            intruders.append(intruder)
+            extra = make(intruder.context)
+            with pytest.raises(ForeignChange) as info:
+                rm.acquire(2000)  # 20 s of pulses: only the foreign change ends it early
+            assert info.value.kind == kind and text in info.value.cause, info.value.cause
+            shared = lis.wait_for(lambda: _diag_statuses(lis, "linac_sim/machine", DiagnosticStatus.ERROR)[n0:],
+                                  10, "the machine's own report")
+            assert "topics shared" in shared[0][0].message
+            extra.destroy_node()
+            intruder.close()
+            poll_until(lambda: op.node.count_publishers(cv.TOPIC_BPM_X) == 1 and sum(
+                n == ("linac_sim", "/") for n in op.node.get_node_names_and_namespaces()) == 1,
+                10, "the intruder gone from the graph")  # the graph has no event to wait on
+    finally:
+        for i in intruders:
+            with contextlib.suppress(Exception):
+                i.close()
+        op.close()
+
+
+def test_flood_of_new_conditions_never_stalls_the_pulse_loop(tmp_path):
+    """Issue 8: a new beam condition used to stall the pulse loop while its
+    linear model was built (~2.7 s on the full linac). 20 distinct bunch
+    populations per second for 5 s on a 60 GeV linac (a build takes ~0.2 s
+    there, a tracked pulse ~3 ms): the 1 s status keeps its period, the
+    machine keeps (nearly) its 50 Hz, every condition reaches the tags, and
+    the model builds pending stay bounded."""
+    rate = 50.0
+    machine_yaml = write_short_machine(tmp_path, final_energy=60e9)
+    with running_machine(tmp_path, dict(machine=str(machine_yaml), rate_hz=rate),
+                         [(cv.TOPIC_DIAGNOSTICS, DiagnosticArray, cv.DIAGNOSTICS_QOS),
+                          (cv.TOPIC_LAYOUT, String, cv.LATCHED_QOS)], keep=100000) as run:
+        lis, proc = run["listener"], run["proc"]
+        nominal = json.loads(lis.wait_for(lambda: lis.latest(cv.TOPIC_LAYOUT), 10, "layout").data)[
+            "nominal_bunch_population"]
+        pub = lis.publisher(cv.TOPIC_POPULATION, Float64, cv.COMMAND_QOS)
+        lis.wait_subscribers(pub)
+        lis.wait_for(lambda: _diag_statuses(lis, "linac_sim/machine"), 10, "the first status")
+        rss0 = _rss_kb(proc.pid)
+        first = _last_frame(lis).pulse_id
+        t0 = time.monotonic()
+        populations = [nominal * (0.5 + 0.005 * i) for i in range(100)]
+        for i, p in enumerate(populations):
+            pub.publish(Float64(data=p))
+            time.sleep(max(0.0, t0 + 0.05 * (i + 1) - time.monotonic()))  # pacing: 20 per second
+        flood_s = time.monotonic() - t0
+        lis.wait_for(lambda: _last_frame(lis).state.bunch_population == populations[-1], 10, "the last condition")
+        n_status = len(_diag_statuses(lis, "linac_sim/machine"))
+        lis.wait_for(lambda: len(_diag_statuses(lis, "linac_sim/machine")) > n_status, 5, "one more status")
+        rss1 = _rss_kb(proc.pid)
+        frames = bpm_frames(lis, cv.TOPIC_BPM_Y)
+        statuses = [(st, kv) for st, kv in _diag_statuses(lis, "linac_sim/machine") if st.message == "running"]
+        stamps = [a.header.stamp.sec + 1e-9 * a.header.stamp.nanosec for a in lis.snapshot(cv.TOPIC_DIAGNOSTICS)
+                  for st in a.status if st.name == "linac_sim/machine" and st.message == "running"]
+    gaps = np.diff(stamps)
+    pulses = [f.pulse_id for f in frames if f.pulse_id > first]
+    seen = {f.state.bunch_population for f in frames} & set(populations)
+    pending = max(int(kv["models_pending"]) for _, kv in statuses)
+    print(f"\nflood {flood_s:.1f} s: status gaps max {gaps.max():.3f} s, {len(pulses)} pulses "
+          f"({len(pulses) / flood_s:.1f} Hz of {rate:g}), {len(seen)} of {len(populations)} populations tagged, "
+          f"models pending <= {pending}, RSS {rss0 / 1024:.0f} -> {rss1 / 1024:.0f} MB")
+    assert gaps.max() < 1.5, gaps
+    assert len(pulses) >= 0.5 * rate * flood_s
+    assert len(seen) >= 90  # at 50 Hz nearly every request gets a pulse of its own
+    assert pending <= 2 * 8  # ConditionCache: at most 8 wanted, a few building
+    assert rss1 - rss0 < 200 * 1024, (rss0, rss1)
+
+
+def poll_until(predicate, timeout: float, what: str, period: float = 0.05):
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        assert time.monotonic() < deadline, f"timed out after {timeout} s waiting for {what}"
+        time.sleep(period)
+
+
+def _rss_kb(pid: int) -> int:
+    with open(f"/proc/{pid}/status") as fh:
+        return next(int(line.split()[1]) for line in fh if line.startswith("VmRSS:"))

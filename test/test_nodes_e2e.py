@@ -34,11 +34,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from test_linac_sim_node import (CORRECTION_TOPICS, Listener, add_request_publishers, node_command,
+                                 running_machine, start_process, stop_process, write_short_machine)
 import ros_helpers
-from test_linac_sim_node import Listener, node_command, start_process, stop_process, write_short_machine
 
 rclpy = pytest.importorskip("rclpy")
-from std_msgs.msg import Float64MultiArray, String  # noqa: E402
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus  # noqa: E402
+from std_msgs.msg import Float64, Float64MultiArray, String  # noqa: E402
 
 from clic_vacc_nodes import conversions as cv  # noqa: E402
 
@@ -49,6 +51,10 @@ GROWTH_REDUCTION = 1000.0
 N_NOISE = 4
 NOISE_SIGMAS = 4.0
 RUN_TIMEOUT_S = 240
+E2E_TOPICS = CORRECTION_TOPICS + [(cv.TOPIC_TRUTH_EMITTANCE, Float64MultiArray, cv.STREAM_SUB_QOS),
+                                  (cv.TOPIC_BPM_Y, Float64MultiArray, cv.STREAM_SUB_QOS),
+                                  (cv.TOPIC_READBACK, Float64MultiArray, cv.LATCHED_QOS),
+                                  (cv.TOPIC_DIAGNOSTICS, DiagnosticArray, cv.DIAGNOSTICS_QOS)]
 
 
 def _offline(machine_yaml: Path, bpm_resolution=None, noise_seed=None):
@@ -73,56 +79,50 @@ def _truth_for_kicks(machine_yaml: Path, kx, ky):
     return e0, (u.emittance_x, u.emittance_y), (t.emittance_x, t.emittance_y)
 
 
-def _run(tmp: Path, machine_yaml: Path, sim_params: dict, log_dir: Path | None):
-    """Start linac_sim, then dw_corrector; wait for the corrector to finish."""
+def _sim_params(machine_yaml: Path, **kw) -> dict:
+    return dict(machine=str(machine_yaml), seed=SEED, rate_hz=0.0, latency_pulses=LATENCY, **kw)
+
+
+def run_corrector(run: dict, params: dict, during=None, log_name: str = "dw_corrector.log") -> dict:
+    """dw_corrector (resolved like `ros2 run`) against the machine of `run`,
+    to its end; `during(proc, listener)` runs while it works. The listener
+    forgets earlier messages first. -> rc, log, summary, progress, elapsed."""
     pytest.importorskip("clic_vacc.correction")
-    sim_cmd = node_command("linac_sim", dict(machine=str(machine_yaml), seed=SEED, rate_hz=0.0,
-                                             latency_pulses=LATENCY, **sim_params,
-                                             **({"log_dir": str(log_dir)} if log_dir else {})),
-                           allow_module_fallback=False)
-    dw_cmd = node_command("dw_corrector", dict(pulses=PULSES, timeout_s=20.0, linger_s=2.0),
-                          allow_module_fallback=False)
-    with ros_helpers.DomainLease() as domain_id:
-        env = ros_helpers.base_env()
-        env["ROS_DOMAIN_ID"] = str(domain_id)
-        env["ROS_LOG_DIR"] = str(tmp / "ros_log")
-        sim = start_process(sim_cmd, env, tmp, "linac_sim.log")
-        lis = dw = None
-        try:
-            lis = Listener(domain_id, "e2e_listener")
-            for topic, typ, qos in [(cv.TOPIC_SUMMARY, String, cv.LATCHED_QOS),
-                                    (cv.TOPIC_PROGRESS, String, cv.COMMAND_QOS),
-                                    (cv.TOPIC_TRUTH_EMITTANCE, Float64MultiArray, cv.STREAM_SUB_QOS),
-                                    (cv.TOPIC_BPM_Y, Float64MultiArray, cv.STREAM_SUB_QOS),
-                                    (cv.TOPIC_READBACK, Float64MultiArray, cv.LATCHED_QOS)]:
-                lis.subscribe(topic, typ, qos, keep=200000)
-            lis.wait_for(lambda: lis.latest(cv.TOPIC_BPM_Y), 120, "the machine's first pulse")
-            t0 = time.monotonic()
-            dw = start_process(dw_cmd, env, tmp, "dw_corrector.log")
-            dw.wait(RUN_TIMEOUT_S)
-            elapsed = time.monotonic() - t0
-            dw_log = dw.log_path.read_text()
-            assert dw.returncode == 0, f"dw_corrector exit {dw.returncode}\n{dw_log[-4000:]}"
-            summary = json.loads(lis.wait_for(lambda: lis.latest(cv.TOPIC_SUMMARY), 10, "summary").data)
-            time.sleep(0.5)  # a few pulses with the final kicks
-            data = dict(summary=summary, elapsed=elapsed,
-                        progress=[json.loads(m.data) for m in lis.snapshot(cv.TOPIC_PROGRESS)],
-                        truth=[cv.from_float_array(m.data) for m in lis.snapshot(cv.TOPIC_TRUTH_EMITTANCE)],
-                        frames={f.pulse_id: f for f in map(cv.decode_bpm, lis.snapshot(cv.TOPIC_BPM_Y))},
-                        readback=cv.decode_readback(lis.latest(cv.TOPIC_READBACK)), dw_log=dw_log)
-        finally:
-            if dw is not None and dw.poll() is None:
-                stop_process(dw)
-            elif dw is not None:
-                dw.log_file.close()
-            if lis is not None:
-                lis.close()
-            rc = stop_process(sim)
-        sim_log = sim.log_path.read_text()
-        assert rc == 0, f"linac_sim exit {rc}\n{sim_log[-3000:]}"
-        assert "Traceback" not in sim_log, sim_log[-3000:]
-        data["sim_log"] = sim_log
-        return data
+    lis = run["listener"]
+    lis.clear()
+    cmd = node_command("dw_corrector", dict(pulses=PULSES, timeout_s=20.0, linger_s=2.0) | params,
+                       allow_module_fallback=False)
+    t0 = time.monotonic()
+    dw = start_process(cmd, run["env"], run["tmp"], log_name)
+    try:
+        if during is not None:
+            during(dw, lis)
+        dw.wait(RUN_TIMEOUT_S)
+    finally:
+        if dw.poll() is None:
+            stop_process(dw)
+        else:
+            dw.log_file.close()
+    log = dw.log_path.read_text()
+    summary = json.loads(lis.wait_for(lambda: lis.latest(cv.TOPIC_SUMMARY), 10, f"summary\n{log[-3000:]}").data)
+    return dict(rc=dw.returncode, log=log, summary=summary, elapsed=time.monotonic() - t0,
+                progress=[json.loads(m.data) for m in lis.snapshot(cv.TOPIC_PROGRESS)])
+
+
+def _collect(run: dict, out: dict, nominal_population: float) -> dict:
+    """Add the machine's view of the run (truth, BPM frames, readback) once
+    pulses under the final kicks at the nominal condition are in."""
+    lis = run["listener"]
+    data = dict(out)
+
+    def final_pulses():
+        data.update(truth=[cv.from_float_array(m.data) for m in lis.snapshot(cv.TOPIC_TRUTH_EMITTANCE)],
+                    frames={f.pulse_id: f for f in map(cv.decode_bpm, lis.snapshot(cv.TOPIC_BPM_Y))},
+                    readback=cv.decode_readback(lis.latest(cv.TOPIC_READBACK)))
+        return len(_final_truth(data, nominal_population)) >= 3
+
+    lis.wait_for(final_pulses, 10, "pulses under the final kicks")
+    return data
 
 
 def _final_truth(data, nominal_population):
@@ -143,9 +143,52 @@ def machine_yaml(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def noisy_run(tmp_path_factory, machine_yaml):
+def nominal_population(machine_yaml):
+    from clic_vacc.config import load_machine_config
+
+    return load_machine_config(str(machine_yaml)).bunch_population
+
+
+@pytest.fixture(scope="module")
+def noisy_run(tmp_path_factory, machine_yaml, nominal_population):
+    """The noisy machine records to MCAP, so it is stopped (log closed) in the fixture."""
     tmp = tmp_path_factory.mktemp("e2e_noisy")
-    return _run(tmp, machine_yaml, {}, tmp / "logs") | {"tmp": tmp}
+    with running_machine(tmp, _sim_params(machine_yaml, log_dir=str(tmp / "logs")), E2E_TOPICS,
+                         name="e2e_listener", keep=200000, allow_module_fallback=False) as run:
+        out = run_corrector(run, {})
+        assert out["rc"] == 0, f"dw_corrector exit {out['rc']}\n{out['log'][-4000:]}"
+        data = _collect(run, out, nominal_population)
+    return data | {"tmp": tmp, "sim_log": (tmp / "linac_sim.log").read_text()}
+
+
+@pytest.fixture(scope="module")
+def exact_machine(tmp_path_factory, machine_yaml, nominal_population):
+    """A noise-free machine shared by the tests below; each leaves it with
+    zero kicks at the nominal condition (`reset_machine`)."""
+    tmp = tmp_path_factory.mktemp("e2e_exact")
+    with running_machine(tmp, _sim_params(machine_yaml, bpm_resolution=0.0), E2E_TOPICS, name="e2e_exact",
+                         keep=200000, allow_module_fallback=False) as run:
+        add_request_publishers(run["listener"])
+        yield run | dict(nominal_population=nominal_population)
+
+
+def reset_machine(run: dict) -> None:
+    """Zero kicks, nominal condition: what a fresh machine has."""
+    lis, pubs, nominal = run["listener"], run["listener"].pubs, run["nominal_population"]
+    m = cv.decode_readback(lis.wait_for(lambda: lis.latest(cv.TOPIC_READBACK), 10, "readback"))[2].size
+    for plane in ("x", "y"):
+        pubs[plane].publish(cv.float_multi_array(np.zeros(m), "corrector"))
+    pubs["population"].publish(Float64(data=nominal))
+    pubs["delta"].publish(Float64(data=0.0))
+    pubs["quad"].publish(cv.float_multi_array([1.0, 1.0]))
+
+    def fresh():
+        r = cv.decode_readback(lis.latest(cv.TOPIC_READBACK))
+        s = cv.decode_bpm(lis.latest(cv.TOPIC_BPM_Y)).state
+        return not r[2].any() and not r[3].any() and s.corrector_revision == r[0] and \
+            (s.bunch_population, s.energy_offset, s.quad_scale_f, s.quad_scale_d) == (nominal, 0.0, 1.0, 1.0)
+
+    lis.wait_for(fresh, 10, "zero kicks at the nominal condition")
 
 
 def test_dw_over_ros_reduces_emittance_growth(noisy_run, machine_yaml):
@@ -214,9 +257,10 @@ def test_mcap_log_decodes(noisy_run):
     assert counts[cv.TOPIC_LAYOUT] == 1 and counts[cv.TOPIC_MACHINE_CONFIG] == 1
 
 
-def test_dw_over_ros_without_noise_equals_offline(tmp_path, machine_yaml):
-    data = _run(tmp_path, machine_yaml, {"bpm_resolution": 0.0}, None)
-    s = data["summary"]
+def test_dw_over_ros_without_noise_equals_offline(exact_machine, machine_yaml):
+    out = run_corrector(exact_machine, {})
+    assert out["rc"] == 0, out["log"][-4000:]
+    s = out["summary"]
     assert s["status"] == "done"
     res, ex, ey = _offline(machine_yaml, bpm_resolution=0.0)
     kx, ky = np.array(s["kicks_x"]), np.array(s["kicks_y"])
@@ -226,57 +270,63 @@ def test_dw_over_ros_without_noise_equals_offline(tmp_path, machine_yaml):
     assert res.pulses_used - LATENCY <= s["pulses_used"] <= res.pulses_used
     _, _, (cx, cy) = _truth_for_kicks(machine_yaml, kx, ky)
     assert cy == pytest.approx(ey, rel=1e-6) and cx == pytest.approx(ex, rel=1e-6)
+    reset_machine(exact_machine)
 
 
-def test_dw_corrector_sigint_stops_after_current_step(tmp_path, machine_yaml):
-    """SIGINT during the run: the corrector finishes the window iteration it is
-    in, returns the machine to nominal, and the summary says stopped and
-    lists the applied kicks (= the machine's readback)."""
-    pytest.importorskip("clic_vacc.correction")
-    from clic_vacc.config import load_machine_config
+def test_dw_corrector_sigint_stops_within_a_pulse_wait(exact_machine):
+    """SIGINT during the run: the corrector stops within one pulse wait (not
+    at the end of the window), puts back the kicks of the last completed
+    window iteration at the nominal condition, exits 130, and the summary
+    says stopped and lists the applied kicks (= the machine's readback)."""
     from clic_vacc.interface import MachineState
 
-    sim_cmd = node_command("linac_sim", dict(machine=str(machine_yaml), seed=SEED, rate_hz=0.0,
-                                             latency_pulses=LATENCY), allow_module_fallback=False)
-    dw_cmd = node_command("dw_corrector", dict(pulses=PULSES, linger_s=2.0), allow_module_fallback=False)
-    with ros_helpers.DomainLease() as domain_id:
-        env = ros_helpers.base_env()
-        env["ROS_DOMAIN_ID"] = str(domain_id)
-        env["ROS_LOG_DIR"] = str(tmp_path / "ros_log")
-        sim = start_process(sim_cmd, env, tmp_path, "linac_sim.log")
-        lis = dw = None
-        try:
-            lis = Listener(domain_id, "e2e_sigint")
-            for topic, typ, qos in [(cv.TOPIC_SUMMARY, String, cv.LATCHED_QOS),
-                                    (cv.TOPIC_PROGRESS, String, cv.COMMAND_QOS),
-                                    (cv.TOPIC_BPM_Y, Float64MultiArray, cv.STREAM_SUB_QOS),
-                                    (cv.TOPIC_READBACK, Float64MultiArray, cv.LATCHED_QOS)]:
-                lis.subscribe(topic, typ, qos)
-            lis.wait_for(lambda: lis.latest(cv.TOPIC_BPM_Y), 120, "the machine's first pulse")
-            dw = start_process(dw_cmd, env, tmp_path, "dw_corrector.log")
+    sent = {}
+
+    def interrupt(dw, lis):
+        lis.wait_for(lambda: lis.latest(cv.TOPIC_PROGRESS), 120, "the first progress message")
+        sent["t"] = time.monotonic()
+        dw.send_signal(signal.SIGINT)
+        lis.wait_for(lambda: lis.latest(cv.TOPIC_SUMMARY), 30, "the summary")
+        sent["summary_after_s"] = time.monotonic() - sent["t"]
+
+    out = run_corrector(exact_machine, {}, during=interrupt)
+    log, s, lis = out["log"], out["summary"], exact_machine["listener"]
+    assert out["rc"] == 130, log
+    assert "Traceback" not in log and "terminate called" not in log, log
+    assert s["status"] == "stopped" and s["stopped"] is True and "restore_error" not in s, s
+    # stopped at once: what is left is restoring the kicks (LATENCY + 1 pulses, a few ms free running)
+    assert sent["summary_after_s"] < 1.0, (sent, log)
+    n_windows = out["progress"][-1]["n_windows"]
+    assert 1 <= len(s["windows"]) < n_windows
+    last_done = out["progress"][len(s["windows"]) - 1]
+    np.testing.assert_array_equal(np.array(s["kicks_x"]), np.array(last_done["kicks_x"]))
+    np.testing.assert_array_equal(np.array(s["kicks_y"]), np.array(last_done["kicks_y"]))
+    rev, _, rx, ry = cv.decode_readback(lis.latest(cv.TOPIC_READBACK))
+    assert rev == s["corrector_revision"]
+    np.testing.assert_array_equal(np.array(s["kicks_x"]), rx)
+    np.testing.assert_array_equal(np.array(s["kicks_y"]), ry)
+    nominal = MachineState(exact_machine["nominal_population"], 0.0, 1.0, 1.0, rev)
+    lis.wait_for(lambda: cv.decode_bpm(lis.latest(cv.TOPIC_BPM_Y)).state == nominal, 5,
+                 "pulses at the nominal condition under the restored kicks")
+    reset_machine(exact_machine)
+
+
+def test_dw_corrector_machine_lost(tmp_path, machine_yaml):
+    """The machine stops during the correction: exit status 4 after timeout_s
+    of silence, status machine_lost in the summary and on /diagnostics."""
+    with running_machine(tmp_path, _sim_params(machine_yaml), E2E_TOPICS, name="e2e_lost",
+                         allow_module_fallback=False) as run:
+        def kill_machine(dw, lis):
             lis.wait_for(lambda: lis.latest(cv.TOPIC_PROGRESS), 120, "the first progress message")
-            dw.send_signal(signal.SIGINT)
-            rc = dw.wait(60)
-            log = dw.log_path.read_text()
-            assert rc == 0, log
-            assert "Traceback" not in log and "terminate called" not in log, log
-            s = json.loads(lis.wait_for(lambda: lis.latest(cv.TOPIC_SUMMARY), 10, "summary").data)
-            assert s["status"] == "stopped" and s["stopped"] is True
-            n_windows = json.loads(lis.latest(cv.TOPIC_PROGRESS).data)["n_windows"]
-            assert 1 <= len(s["windows"]) < n_windows
-            time.sleep(0.2)
-            rev, _, rx, ry = cv.decode_readback(lis.latest(cv.TOPIC_READBACK))
-            assert rev == s["corrector_revision"]
-            np.testing.assert_array_equal(np.array(s["kicks_x"]), rx)
-            np.testing.assert_array_equal(np.array(s["kicks_y"]), ry)
-            last = cv.decode_bpm(lis.latest(cv.TOPIC_BPM_Y)).state
-            assert last == MachineState(load_machine_config(str(machine_yaml)).bunch_population, 0.0, 1.0, 1.0, rev)
-        finally:
-            if dw is not None:
-                stop_process(dw)
-            if lis is not None:
-                lis.close()
-            assert stop_process(sim) == 0
+            assert stop_process(run["proc"]) == 0
+
+        out = run_corrector(run, dict(timeout_s=2.0, linger_s=0.5), during=kill_machine)
+        errors = [st.message for a in run["listener"].snapshot(cv.TOPIC_DIAGNOSTICS) for st in a.status
+                  if st.level == DiagnosticStatus.ERROR]
+    assert out["rc"] == 4, out["log"][-3000:]
+    assert out["summary"]["status"] == "machine_lost" and "machine lost" in out["summary"]["error"]
+    assert any("machine lost: no message from it for" in e for e in errors), errors
+    assert "Traceback" not in out["log"]
 
 
 def test_dw_corrector_times_out_without_machine(tmp_path, repo_root):
