@@ -4,7 +4,8 @@ Machine A (3.2 km, 9 -> 250 GeV), measured responses, the default
 CorrectionSettings (seed DW set-up). Offline: InProcessMachine +
 run_correction in this process. ROS: linac_sim and dw_corrector as separate
 processes (resolved like `ros2 run` from the colcon install when it is
-built, else `python -m`), on a private ROS domain, the machine free-running
+built, else `python -m`), on a private ROS domain (leased like the tests'
+domains, clic_vacc_nodes.ros_domain, unless ROS_DOMAIN_ID is set), the machine free-running
 (rate_hz 0). Times are of the correction itself (machine start-up and the
 first tracking excluded on both sides); the ROS figure is dw_corrector's
 own elapsed_s from its summary.
@@ -18,7 +19,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import random
 import signal
 import subprocess
 import sys
@@ -68,6 +68,13 @@ def truth_for(args, kx, ky) -> float:
 
 
 def ros(args, workdir: Path):
+    from clic_vacc_nodes.ros_domain import private_domain
+
+    with private_domain() as env:
+        return _ros(args, workdir, env)
+
+
+def _ros(args, workdir: Path, env: dict):
     import rclpy
     from rclpy.context import Context
     from rclpy.executors import SingleThreadedExecutor
@@ -76,9 +83,6 @@ def ros(args, workdir: Path):
 
     from clic_vacc_nodes import conversions as cv
 
-    env = dict(os.environ)
-    env.setdefault("ROS_DOMAIN_ID", str(random.randint(20, 99)))
-    env.pop("ROS_LOCALHOST_ONLY", None)
     env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     env["PYTHONUNBUFFERED"] = "1"
     env["ROS_LOG_DIR"] = str(workdir / "ros_log")

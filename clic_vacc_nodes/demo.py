@@ -4,9 +4,11 @@
 
 Starts both nodes as separate processes resolved exactly like
 `ros2 run clic_vacc <exe>` (ament index package prefix + lib/clic_vacc/<exe>),
-on a private ROS domain with localhost-only discovery, waits for the
-correction to finish, stops the machine (which closes its MCAP log), and
-turns the log into plots with `clic_vacc report`.
+on a private ROS domain (leased like the tests' domains,
+`clic_vacc_nodes.ros_domain.DomainLease`, unless ROS_DOMAIN_ID is set) with
+localhost-only discovery, waits for the correction to finish, stops the
+machine (which closes its MCAP log), and turns the log into plots with
+`clic_vacc report`.
 """
 from __future__ import annotations
 
@@ -14,7 +16,6 @@ import argparse
 import glob
 import json
 import os
-import random
 import signal
 import subprocess
 import sys
@@ -45,12 +46,15 @@ def main(argv=None) -> int:
     ap.add_argument("--method", default="DW")
     ap.add_argument("--timeout", type=float, default=3600.0, help="give up after this many seconds")
     args = ap.parse_args(argv)
+    os.makedirs(os.path.abspath(args.out), exist_ok=True)
+    from clic_vacc_nodes.ros_domain import private_domain
+
+    with private_domain() as env:
+        return _run(args, env)
+
+
+def _run(args, env) -> int:
     out = os.path.abspath(args.out)
-    os.makedirs(out, exist_ok=True)
-    env = dict(os.environ)
-    env.setdefault("ROS_DOMAIN_ID", str(random.randint(20, 99)))
-    env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-    env.pop("ROS_LOCALHOST_ONLY", None)
     for f in glob.glob(os.path.join(out, "*.mcap")):
         os.remove(f)  # one log per demo run
     sim_cmd = [executable("linac_sim")] + ros_args(dict(machine=args.machine, seed=args.seed, rate_hz=0.0,

@@ -15,26 +15,20 @@ Environment layout (kept in step with the Makefile):
 """
 from __future__ import annotations
 
-import contextlib
-import errno
-import fcntl
-import itertools
 import os
 import sys
 from pathlib import Path
 
 PACKAGE = "clic_vacc"
 REPO_ROOT = Path(__file__).resolve().parent.parent
+if str(REPO_ROOT) not in sys.path:
+    sys.path.insert(0, str(REPO_ROOT))  # before the import below, also under a plain `pytest`
+
+# The domain lock lives in the package: the demo and the benchmarks use it too.
+from clic_vacc_nodes.ros_domain import DOMAIN_LOCK_DIR, DOMAIN_MAX, DOMAIN_MIN, DomainLease  # noqa: E402,F401
+
 INSTALL_BASE = REPO_ROOT / "install"
 PYVER = f"{sys.version_info.major}.{sys.version_info.minor}"
-
-# ROS_DOMAIN_ID 1..101: above 101 Fast DDS ports start to collide with the
-# Linux ephemeral port range; 0 is everyone's default, so it is left out.
-DOMAIN_MIN, DOMAIN_MAX = 1, 101
-# Shared by all pytest runs on the machine, so parallel runs (other
-# checkouts, CI) never pick the same domain while both hold it.
-DOMAIN_LOCK_DIR = Path(os.environ.get("CLIC_VACC_DOMAIN_LOCK_DIR", "/tmp/clic_vacc_ros_domains"))
-
 
 class Ros2RunError(RuntimeError):
     """An executable cannot be resolved the way `ros2 run` would."""
@@ -127,56 +121,3 @@ def shebang_interpreter(path: Path) -> str:
     if not first.startswith("#!"):
         raise Ros2RunError(f"{path} has no #! line: {first!r}")
     return first[2:].strip().split()[0]
-
-
-class DomainLease:
-    """Holds an flock on <lock dir>/<id>.lock; the id is ours while held.
-
-    flock dies with the process, so a crashed run never leaks an id.
-    """
-
-    _counter = itertools.count()
-
-    def __init__(self, lock_dir: Path = DOMAIN_LOCK_DIR):
-        self.lock_dir = Path(lock_dir)
-        self.domain_id: int | None = None
-        self._fh = None
-
-    def acquire(self) -> int:
-        self.lock_dir.mkdir(parents=True, exist_ok=True)
-        with contextlib.suppress(PermissionError):
-            os.chmod(self.lock_dir, 0o1777)  # other users' runs can lock too
-        span = DOMAIN_MAX - DOMAIN_MIN + 1
-        # Start from pid + counter so concurrent runs start far apart and
-        # successive tests in one run do not reuse a just-freed id (its DDS
-        # participants may still be announcing themselves for a moment).
-        start = (os.getpid() * 7 + next(self._counter)) % span
-        for i in range(span):
-            candidate = DOMAIN_MIN + (start + i) % span
-            fh = open(self.lock_dir / f"{candidate}.lock", "a+")
-            try:
-                fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except OSError as exc:
-                fh.close()
-                if exc.errno in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
-                    continue
-                raise
-            fh.seek(0)
-            fh.truncate()
-            fh.write(f"{os.getpid()}\n")
-            fh.flush()
-            self._fh, self.domain_id = fh, candidate
-            return candidate
-        raise RuntimeError(f"all ROS domain ids {DOMAIN_MIN}..{DOMAIN_MAX} are locked under {self.lock_dir}")
-
-    def release(self) -> None:
-        if self._fh is not None:
-            fcntl.flock(self._fh, fcntl.LOCK_UN)
-            self._fh.close()
-            self._fh = None
-
-    def __enter__(self) -> int:
-        return self.acquire()
-
-    def __exit__(self, *exc) -> None:
-        self.release()

@@ -1,0 +1,78 @@
+"""The node plumbing shared by every executable: run_main's exit statuses,
+dw_corrector's mapping of outcomes to exit statuses, the domain lease."""
+from __future__ import annotations
+
+import os
+
+import pytest
+
+pytest.importorskip("rclpy")
+
+from clic_vacc_nodes.node_main import EXIT_PARAMS, BadParameters, NodeExit, run_main  # noqa: E402
+
+
+@pytest.mark.parametrize("outcome, rc, stderr", [
+    (0, 0, ""),
+    (7, 7, ""),
+    (NodeExit("refusing to start: taken", 3), 3, "t: refusing to start: taken"),
+    (BadParameters("bad parameters: gain"), EXIT_PARAMS, "bad parameters: gain"),
+    (RuntimeError("boom"), 1, "t: error: RuntimeError: boom"),
+    (KeyboardInterrupt(), 130, ""),  # a signal: session.interrupted_rc
+])
+def test_run_main_exit_status_and_clean_shutdown(isolated_ros_env, capsys, outcome, rc, stderr):
+    import rclpy
+
+    closed = []
+
+    def body(session):
+        session.interrupted_rc = 130
+        node = session.add(rclpy.create_node("t_node"))
+        session.on_close(lambda: closed.append(node.get_name()))
+        if isinstance(outcome, BaseException):
+            raise outcome
+        return outcome
+
+    assert run_main("t", ["t"], body, own_signals=True) == rc
+    assert stderr in capsys.readouterr().err
+    assert closed == ["t_node"] and not rclpy.ok()  # closed, then ROS shut down, whatever ended the body
+
+
+def test_parameter_exceptions_exit_2_with_the_reason(isolated_ros_env, capsys):
+    import rclpy
+
+    from clic_vacc_nodes import conversions as cv
+
+    def body(session):
+        node = session.add(rclpy.create_node("p_node", cli_args=["--ros-args", "-p", "rate:=-1.0"]))
+        node.declare_parameter("rate", 1.0, cv.parameter_descriptor("rate", 1.0, "r", (0.0, 10.0)))
+        return 0
+
+    assert run_main("p", ["p"], body, own_signals=True) == EXIT_PARAMS
+    assert "p: bad parameters:" in capsys.readouterr().err
+
+
+def test_dw_corrector_exit_statuses():
+    from clic_vacc.control import FOREIGN_CONDITION, ForeignChange
+    from clic_vacc_nodes.dw_corrector import EXIT_CODES, exit_status
+    from clic_vacc_nodes.ros_machine import MachineLost, MachineTimeout, StopRequested
+
+    got = {exit_status(None), exit_status(None, stopped=True), exit_status(StopRequested()),
+           exit_status(KeyboardInterrupt()), exit_status(ForeignChange(FOREIGN_CONDITION, "x")),
+           exit_status(MachineLost("x")), exit_status(MachineTimeout("x")), exit_status(ValueError())}
+    assert got == {("done", 0), ("stopped", 130), ("aborted", 130), ("foreign_change", 5),
+                   ("machine_lost", 4), ("timeout", 3), ("error", 1)}
+    documented = {code for _, code, _ in EXIT_CODES}
+    assert {code for _, code in got} | {EXIT_PARAMS} == documented
+
+
+def test_private_domain_leases_unless_the_caller_chose(monkeypatch):
+    from clic_vacc_nodes.ros_domain import DOMAIN_MAX, DOMAIN_MIN, DomainLease, private_domain
+
+    monkeypatch.delenv("ROS_DOMAIN_ID", raising=False)
+    with private_domain() as env:
+        leased = int(env["ROS_DOMAIN_ID"])
+        assert DOMAIN_MIN <= leased <= DOMAIN_MAX and env["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "LOCALHOST"
+        with DomainLease() as other:
+            assert other != leased  # held while the block runs
+    with private_domain(dict(os.environ, ROS_DOMAIN_ID="42")) as env:
+        assert env["ROS_DOMAIN_ID"] == "42"
