@@ -32,8 +32,8 @@ if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
 
-def _command(exe: str, params: dict) -> list[str]:
-    """`ros2 run clic_vacc <exe> --ros-args -p ...` (test/ros_helpers.py), or
+def command(exe: str, params: dict, args=()) -> list[str]:
+    """`ros2 run clic_vacc <exe> [args] --ros-args -p ...` (test/ros_helpers.py), or
     `python -m clic_vacc_nodes.<exe>` if the colcon install is not built."""
     sys.path.insert(0, str(REPO / "test"))
     from ros_helpers import Ros2RunError, ros2_run_path
@@ -42,7 +42,8 @@ def _command(exe: str, params: dict) -> list[str]:
         cmd = [str(ros2_run_path(exe))]
     except Ros2RunError:
         cmd = [sys.executable, "-m", f"clic_vacc_nodes.{exe}"]
-    return cmd + ["--ros-args"] + [a for k, v in params.items() for a in ("-p", f"{k}:={v}")]
+    return cmd + list(args) + (["--ros-args"] + [a for k, v in params.items() for a in ("-p", f"{k}:={v}")]
+                               if params else [])
 
 
 def offline(args):
@@ -106,7 +107,7 @@ def _ros(args, workdir: Path, env: dict):
     spin = threading.Thread(target=lambda: _spin(ex), daemon=True)
     spin.start()
     sim_log = open(workdir / "linac_sim.log", "w")
-    sim = subprocess.Popen(_command("linac_sim", dict(machine=args.machine, seed=args.seed, rate_hz=0.0,
+    sim = subprocess.Popen(command("linac_sim", dict(machine=args.machine, seed=args.seed, rate_hz=0.0,
                                                       latency_pulses=args.latency)),
                            env=env, cwd=workdir, stdout=sim_log, stderr=subprocess.STDOUT)
     dw = None
@@ -116,7 +117,7 @@ def _ros(args, workdir: Path, env: dict):
                 raise RuntimeError(f"linac_sim never pulsed; see {workdir / 'linac_sim.log'}")
         t0 = time.perf_counter()
         with open(workdir / "dw_corrector.log", "w") as dw_log:
-            dw = subprocess.Popen(_command("dw_corrector", dict(pulses=args.pulses, linger_s=1.0, timeout_s=60.0)),
+            dw = subprocess.Popen(command("dw_corrector", dict(pulses=args.pulses, linger_s=1.0, timeout_s=60.0)),
                                   env=env, cwd=workdir, stdout=dw_log, stderr=subprocess.STDOUT)
             rc = dw.wait(args.timeout)
         wall = time.perf_counter() - t0
