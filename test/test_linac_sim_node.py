@@ -659,6 +659,7 @@ def test_dw_corrector_stops_on_a_foreign_condition_change(machine_run, layout):
     finally:
         stop_process(dw)
     log = dw.log_path.read_text()
+    print(f"\ndw_corrector exit {rc} {detected_after:.2f} s after the foreign population request")
     try:
         assert rc == 5, log
         assert detected_after < 5.0, (detected_after, log)  # found, not timed out (timeout_s 10)

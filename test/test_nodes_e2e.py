@@ -291,6 +291,7 @@ def test_dw_corrector_sigint_stops_within_a_pulse_wait(exact_machine):
 
     out = run_corrector(exact_machine, {}, during=interrupt)
     log, s, lis = out["log"], out["summary"], exact_machine["listener"]
+    print(f"\nSIGINT -> summary (stopped, restored) after {sent['summary_after_s']:.3f} s")
     assert out["rc"] == 130, log
     assert "Traceback" not in log and "terminate called" not in log, log
     assert s["status"] == "stopped" and s["stopped"] is True and "restore_error" not in s, s
