@@ -1,11 +1,12 @@
 """End to end: linac_sim + dw_corrector as separate processes, started the way
 `ros2 run clic_vacc <exe>` would (test/ros_helpers.py, colcon install), DW
 with measured responses on a short linac (machine A up to 20 GeV, ~150 m).
+Machines start through `running_machine` (test_linac_sim_node.py), the
+corrector through `run_corrector`.
 
-Two runs, each on its own ROS domain:
-
-* ``noisy``: the nominal 0.1 um BPM resolution, free-running machine
-  (rate_hz = 0), latency 2 pulses, every topic recorded to MCAP.
+* ``noisy`` (its own machine and domain): the nominal 0.1 um BPM
+  resolution, free-running machine (rate_hz = 0), latency 2 pulses, every
+  topic recorded to MCAP.
   - correction: the final truth vertical emittance growth is reduced by at
     least GROWTH_REDUCTION vs the uncorrected machine (measured: ~1e4-1e5);
   - agreement with offline: the offline run (InProcessMachine +
@@ -19,10 +20,13 @@ Two runs, each on its own ROS domain:
   - the truth emittance the machine published for the final kicks equals
     the in-process Machine's for the same kicks (1e-9 relative: same physics);
   - every message in the MCAP log decodes with rclpy's deserializer.
-* ``exact``: bpm_resolution = 0. With no noise the readings are a
-  deterministic function of the settings, so the ROS run must reproduce the
-  offline kicks to 1e-9 relative (anything else means the interface mixed
-  pulses from different states or lost a setpoint).
+* ``exact`` (one machine shared by the tests that follow it, each leaving it
+  with zero kicks at the nominal condition): bpm_resolution = 0. With no
+  noise the readings are a deterministic function of the settings, so the
+  ROS run must reproduce the offline kicks to 1e-9 relative (anything else
+  means the interface mixed pulses from different states or lost a
+  setpoint); SIGINT stops the corrector within one pulse wait (exit 130).
+* the machine stopped under a correction: exit 4; no machine at all: exit 3.
 """
 from __future__ import annotations
 
