@@ -5,7 +5,7 @@ CorrectionSettings (seed DW set-up). Offline: InProcessMachine +
 run_correction in this process. ROS: linac_sim and dw_corrector as separate
 processes (resolved like `ros2 run` from the colcon install when it is
 built, else `python -m`), on a private ROS domain (leased like the tests'
-domains, clic_vacc_nodes.ros_domain, unless ROS_DOMAIN_ID is set), the machine free-running
+domains, clic_vacc_nodes.node_processes, unless ROS_DOMAIN_ID is set), the machine free-running
 (rate_hz 0). Times are of the correction itself (machine start-up and the
 first tracking excluded on both sides); the ROS figure is dw_corrector's
 own elapsed_s from its summary.
@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import signal
 import subprocess
 import sys
 import tempfile
@@ -69,7 +68,7 @@ def truth_for(args, kx, ky) -> float:
 
 
 def ros(args, workdir: Path):
-    from clic_vacc_nodes.ros_domain import private_domain
+    from clic_vacc_nodes.node_processes import private_domain
 
     with private_domain() as env:
         return _ros(args, workdir, env)
@@ -127,13 +126,11 @@ def _ros(args, workdir: Path, env: dict):
             cond.wait_for(lambda: "summary" in got, timeout=10)
         summary = json.loads(got["summary"].data)
     finally:
+        from clic_vacc_nodes.node_processes import stop_process
+
         for p in (dw, sim):
-            if p is not None and p.poll() is None:
-                p.send_signal(signal.SIGINT)
-                try:
-                    p.wait(20)
-                except subprocess.TimeoutExpired:
-                    p.kill()
+            if p is not None:
+                stop_process(p, 20.0)
         sim_log.close()
         ex.shutdown(timeout_sec=1.0)
         node.destroy_node()

@@ -29,7 +29,8 @@ sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from dw_ros import command  # noqa: E402
-from soak import machine_file, stop  # noqa: E402
+from soak import machine_file  # noqa: E402
+from clic_vacc_nodes.node_processes import stop_process as stop  # noqa: E402
 
 
 class Client:
@@ -105,7 +106,7 @@ def main() -> int:
     args = ap.parse_args()
     workdir = Path(tempfile.mkdtemp(prefix="hostile_"))
 
-    from clic_vacc_nodes.ros_domain import private_domain
+    from clic_vacc_nodes.node_processes import private_domain
 
     ns = argparse.Namespace(machine="A", final_energy=20e9)
     with private_domain() as env, open(workdir / "linac_sim.log", "w") as log:

@@ -31,7 +31,6 @@ import argparse
 import json
 import os
 import shutil
-import signal
 import subprocess
 import sys
 import tempfile
@@ -46,6 +45,7 @@ sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from dw_ros import command  # noqa: E402
+from clic_vacc_nodes.node_processes import stop_process as stop  # noqa: E402
 
 
 def rss_mb(pid: int) -> float:
@@ -124,17 +124,6 @@ class Watcher:
         self.rclpy.try_shutdown(context=self.ctx)
 
 
-def stop(proc, timeout: float = 60.0) -> int:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(timeout)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(10)
-    return proc.returncode
-
-
 def recorder_drops(log: Path, last_pulse: int) -> dict:
     """BPM messages the recorder should have logged (every pulse from its first
     recorded one to the machine's last) against what the log counts."""
@@ -172,7 +161,7 @@ def main() -> int:
     os.makedirs(args.out, exist_ok=True)
     workdir = Path(tempfile.mkdtemp(prefix="run_", dir=args.out))
 
-    from clic_vacc_nodes.ros_domain import private_domain
+    from clic_vacc_nodes.node_processes import private_domain
 
     with private_domain() as env:
         env["PYTHONUNBUFFERED"] = "1"

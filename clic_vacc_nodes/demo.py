@@ -5,7 +5,7 @@
 Starts both nodes as separate processes resolved exactly like
 `ros2 run clic_vacc <exe>` (ament index package prefix + lib/clic_vacc/<exe>),
 on a private ROS domain (leased like the tests' domains,
-`clic_vacc_nodes.ros_domain.DomainLease`, unless ROS_DOMAIN_ID is set) with
+`clic_vacc_nodes.node_processes.DomainLease`, unless ROS_DOMAIN_ID is set) with
 localhost-only discovery, waits for the correction to finish, stops the
 machine (which closes its MCAP log), and turns the log into plots with
 `clic_vacc report`.
@@ -47,7 +47,7 @@ def main(argv=None) -> int:
     ap.add_argument("--timeout", type=float, default=3600.0, help="give up after this many seconds")
     args = ap.parse_args(argv)
     os.makedirs(os.path.abspath(args.out), exist_ok=True)
-    from clic_vacc_nodes.ros_domain import private_domain
+    from clic_vacc_nodes.node_processes import private_domain
 
     with private_domain() as env:
         return _run(args, env)
@@ -78,11 +78,9 @@ def _run(args, env) -> int:
             rc = dw.wait()
             time.sleep(5.0)  # some pulses (and a truth profile) under the final settings
         finally:
-            sim.send_signal(signal.SIGINT)  # closes the MCAP log cleanly
-            try:
-                sim.wait(60)
-            except subprocess.TimeoutExpired:
-                sim.kill()
+            from clic_vacc_nodes.node_processes import stop_process
+
+            stop_process(sim, 60.0)  # SIGINT: closes the MCAP log cleanly
     logs = sorted(glob.glob(os.path.join(out, "*.mcap")))
     print(f"dw_corrector exit {rc}; linac_sim exit {sim.returncode}; wall {time.monotonic() - t0:.0f} s")
     if not logs:

@@ -25,7 +25,7 @@ if str(REPO_ROOT) not in sys.path:
     sys.path.insert(0, str(REPO_ROOT))  # before the import below, also under a plain `pytest`
 
 # The domain lock lives in the package: the demo and the benchmarks use it too.
-from clic_vacc_nodes.ros_domain import DOMAIN_LOCK_DIR, DOMAIN_MAX, DOMAIN_MIN, DomainLease  # noqa: E402,F401
+from clic_vacc_nodes.node_processes import DOMAIN_LOCK_DIR, DOMAIN_MAX, DOMAIN_MIN, DomainLease  # noqa: E402,F401
 
 INSTALL_BASE = REPO_ROOT / "install"
 PYVER = f"{sys.version_info.major}.{sys.version_info.minor}"

@@ -18,7 +18,6 @@ import contextlib
 import json
 import math
 import os
-import signal
 import subprocess
 import sys
 import threading
@@ -164,15 +163,11 @@ def start_process(cmd, env, cwd, log_name):
 
 
 def stop_process(proc, timeout: float = 15.0) -> int:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(timeout)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(5)
+    from clic_vacc_nodes.node_processes import stop_process as stop
+
+    rc = stop(proc, timeout)
     proc.log_file.close()
-    return proc.returncode
+    return rc
 
 
 def bpm_frames(listener, topic):

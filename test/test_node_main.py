@@ -66,7 +66,7 @@ def test_dw_corrector_exit_statuses():
 
 
 def test_private_domain_leases_unless_the_caller_chose(monkeypatch):
-    from clic_vacc_nodes.ros_domain import DOMAIN_MAX, DOMAIN_MIN, DomainLease, private_domain
+    from clic_vacc_nodes.node_processes import DOMAIN_MAX, DOMAIN_MIN, DomainLease, private_domain
 
     monkeypatch.delenv("ROS_DOMAIN_ID", raising=False)
     with private_domain() as env:

@@ -1,5 +1,6 @@
-"""ROS_DOMAIN_ID leases: a domain id nobody else on this machine uses while
-it is held (no ROS import).
+"""Running clic_vacc nodes as processes (no ROS import): ROS_DOMAIN_ID leases
+(a domain id nobody else on this machine uses while it is held) and
+stopping a node process.
 
 Tests (test/ros_helpers.py, conftest's isolated_ros_env), the demo
 (clic_vacc_nodes.demo) and the benchmarks under bench/ all take their domain
@@ -15,6 +16,8 @@ import errno
 import fcntl
 import itertools
 import os
+import signal
+import subprocess
 from pathlib import Path
 
 # ROS_DOMAIN_ID 1..101: above 101 Fast DDS ports start to collide with the
@@ -92,3 +95,15 @@ def private_domain(environ: dict | None = None):
     with DomainLease() as domain_id:
         env["ROS_DOMAIN_ID"] = str(domain_id)
         yield env
+
+
+def stop_process(proc: subprocess.Popen, timeout: float = 15.0) -> int:
+    """SIGINT (a node's clean stop), SIGKILL after `timeout` s; -> exit status."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5)
+    return proc.returncode
