@@ -27,6 +27,8 @@ class SlicedBunch:
 
     z: slice centre positions [m], head first (descending).
     slice_weight: fraction of the bunch charge in each slice (sums to 1).
+    edges: slice edges [m], head first (n_slices + 1 values, equal widths).
+    sigma_z: rms length of the (uncut) Gaussian [m].
     energy_offset: relative energy offset of each energy macroparticle [1].
     energy_weight: weight of each energy macroparticle inside its slice (sums to 1).
     """
@@ -35,6 +37,8 @@ class SlicedBunch:
     slice_weight: np.ndarray
     energy_offset: np.ndarray
     energy_weight: np.ndarray
+    edges: np.ndarray
+    sigma_z: float
 
     @property
     def n_slices(self) -> int:
@@ -69,11 +73,11 @@ def make_bunch(sigma_z: float, cut_tail: float, cut_head: float, n_slices: int,
     """
     if n_slices < 1 or n_energies < 1:
         raise ValueError("n_slices and n_energies must be >= 1")
+    edges = np.linspace(cut_head * sigma_z, -cut_tail * sigma_z, n_slices + 1)
     if n_slices == 1:
         z = np.array([0.0])
         w = np.array([1.0])
     else:
-        edges = np.linspace(cut_head * sigma_z, -cut_tail * sigma_z, n_slices + 1)
         cdf = np.array([0.5 * (1.0 + math.erf(e / (math.sqrt(2.0) * sigma_z))) for e in edges])
         w = cdf[:-1] - cdf[1:]
         w = w / w.sum()
@@ -86,7 +90,8 @@ def make_bunch(sigma_z: float, cut_tail: float, cut_head: float, n_slices: int,
         x, wh = np.polynomial.hermite_e.hermegauss(n_energies)
         nodes = x * energy_spread
         weights = wh / wh.sum()
-    return SlicedBunch(z=z, slice_weight=w, energy_offset=nodes, energy_weight=weights)
+    return SlicedBunch(z=z, slice_weight=w, energy_offset=nodes, energy_weight=weights, edges=edges,
+                       sigma_z=float(sigma_z))
 
 
 def correlated_energy_spread(energy: np.ndarray, weight: np.ndarray, n_energies: int) -> float:

@@ -84,6 +84,8 @@ class MachineConfig:
     # model switches
     transverse_wake: bool = _param("1", "bool")
     longitudinal_wake: bool = _param("1", "bool")
+    wake_kicks: int = _param("1", "int>=1")
+    beam_loading_compensation: bool = _param("1", "bool")
     linear_cache: bool = _param("1", "bool")
     linear_guard: float = _param("m", "positive")
 

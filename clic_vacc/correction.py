@@ -9,19 +9,28 @@ with u0, R0 the readings/responses at the nominal condition (N, p0) and
 u_t, R_t those of each test condition t of the method:
 
     one-to-one  -
-    DFS         (N, p0 + delta)                  [dispersion-free]
-    DFS-quad    (N, both chains x (1 + delta))
-    WFS         (N, F x (1 + delta), D x (1 - delta))
-    DF+WF       DFS with w_disp and WFS with w_wake: the older dispersion-/wake-free baseline
-    MW          (N * charge_ratio, p0)           [measured wakefield]
+    DFS         (N, p0 + delta)                      [dispersion-free]
+    DFS-quad    (N, both chains x (1 + detuning))
+    WFS         (N, F x (1 + detuning), D x (1 - detuning))
+    DF+WF       DFS-quad with w_disp and WFS with w_wake: the older
+                dispersion-/wake-free steering of the seed's Ref. [3]
+    MW          (N * charge_ratio, p0)               [measured wakefield]
     MW+DF       (N * charge_ratio, p0) with w_wake and (N, p0 + delta) with w_disp
     DW          (N * charge_ratio, p0 + delta) and (N * charge_ratio, p0 - delta)
                 [dispersive wakefield, seed eq. 3]
 
+A p0 + delta beam is, by `energy_test`, a constant relative momentum
+offset along the linac (default), an injection offset, or both quadrupole
+chains scaled by 1/(1 + delta). A charge change keeps the beam at p0 where
+the machine compensates the beam loading (the machine's documented
+semantics of a bunch-charge change).
+
 Responses are measured (kick each corrector by +-dtheta, average pulses,
 central difference, per condition) or taken from the wake-free design model.
-The loop only talks to a `MachineInterface`, so it runs unchanged on the
-in-process machine and over ROS.
+Each window is solved by SVD with a cut (and/or a Tikhonov ridge); with
+`bounded`, the corrector limits are bounds of the problem. The loop only
+talks to a `MachineInterface`, so it runs unchanged on the in-process
+machine and over ROS.
 """
 from __future__ import annotations
 
@@ -38,14 +47,23 @@ METHODS = ("one-to-one", "DFS", "DFS-quad", "WFS", "DF+WF", "MW", "MW+DF", "DW")
 RESPONSES = ("measured", "model")
 
 
+ENERGY_TESTS = ("constant", "injection", "quads")
+DIFFERENCE_WEIGHTS = ("fixed", "bpm")
+
+
 @dataclass(frozen=True)
 class BeamCondition:
-    """A test-beam condition relative to nominal: charge ratio, energy offset, chain scaling."""
+    """A test-beam condition relative to nominal: charge ratio, energy offset
+    (and how it is made: settings.ENERGY_OFFSET_MODES), chain scaling.
+
+    A charge change keeps the beam at p0 where the machine compensates the
+    beam loading (its documented semantics of a bunch-charge change)."""
 
     charge_ratio: float = 1.0
     energy_offset: float = 0.0
     scale_f: float = 1.0
     scale_d: float = 1.0
+    energy_mode: str = "injection"
 
 
 NOMINAL = BeamCondition()
@@ -102,8 +120,20 @@ class CorrectionSettings:
                                   range_=_WEIGHT)
     weight_disp: float = _setting(100.0, "MW+DF: weight of the energy term; DF+WF: of the same-sign detuning term",
                                   range_=_WEIGHT)
-    delta: float = _setting(0.01, "test-beam relative energy offset / chain detuning", "1",
+    delta: float = _setting(0.01, "test-beam relative momentum offset (DFS, MW+DF, DW)", "1",
                             range_=(0.0, 0.1, True, False))
+    energy_test: str = _setting("constant", "how a p0 +- delta test beam is made: 'constant' (relative offset delta "
+                                "all along the linac: injection offset and RF scaled), 'injection' (injection "
+                                "offset only, fades as 1/E), 'quads' (both quadrupole chains scaled by 1/(1 + delta))",
+                                choices=ENERGY_TESTS)
+    detuning: float = _setting(0.05, "quadrupole-chain detuning of DFS-quad, WFS and DF+WF (seed's Ref. [3]: a few "
+                               "per cent)", "1", range_=(0.0, 0.5, True, False))
+    difference_weights: str = _setting("fixed", "'fixed': weight_diff/_wake/_disp as set; 'bpm': every difference "
+                                       "term weighted (bpm_offset_rms^2 + res^2) / (2 res^2), its inverse noise "
+                                       "variance relative to the trajectory term's (res: the published BPM resolution)",
+                                       choices=DIFFERENCE_WEIGHTS)
+    bpm_offset_rms: float = _setting(10e-6, "BPM offset rms the 'bpm' weights assume (survey tolerance)", "m",
+                                     range_=(0.0, 1e-2, True, False))
     charge_ratio: float = _setting(0.1, "test-beam charge / nominal charge (seed: 0.1)", "1",
                                    range_=(0.0, 1.0, True, True))
     dtheta: float = _setting(5e-6, "response-measurement kick", "rad", range_=(0.0, 1e-3, True, False))
@@ -114,7 +144,10 @@ class CorrectionSettings:
     # 5 urad that 10 um quadrupole offsets need, with the same fitted trajectory
     svd_cut: float = _setting(1e-2, "singular values below svd_cut * s_max are dropped (docs/model.md)",
                               range_=(0.0, 1.0, False, False))
-    tikhonov: float = _setting(0.0, "ridge term relative to s_max^2", range_=(0.0, 1e6, False, False))
+    tikhonov: float = _setting(0.0, "ridge term relative to s_max^2 (with svd_cut 0: pure Tikhonov)",
+                               range_=(0.0, 1e6, False, False))
+    bounded: bool = _setting(True, "corrector limits as bounds of the least-squares problem (scipy lsq_linear) "
+                             "when the free solution would exceed them, instead of clipping after the solve")
     gain: float = _setting(1.0, "fraction of the computed kick change applied", range_=(0.0, 1.0, True, False))
     iterations: int = _setting(1, "iterations per window", range_=(1, 1000, False, False))
     passes: int = _setting(1, "sweeps over the whole line", range_=(1, 1000, False, False))
@@ -155,31 +188,56 @@ class CorrectionSettings:
                 return dataclasses.replace(self, schedule=[], **e.overrides)
         return dataclasses.replace(self, schedule=[])
 
-    def terms(self) -> list[tuple[BeamCondition, float]]:
-        """(test condition, weight) of every difference term of the method."""
-        d, q = self.delta, self.charge_ratio
+    def energy_beam(self, delta: float, charge_ratio: float = 1.0) -> BeamCondition:
+        """The p0 + delta test beam as `energy_test` makes it."""
+        if self.energy_test == "quads":
+            return BeamCondition(charge_ratio=charge_ratio, scale_f=1.0 / (1.0 + delta), scale_d=1.0 / (1.0 + delta))
+        return BeamCondition(charge_ratio=charge_ratio, energy_offset=delta, energy_mode=self.energy_test)
+
+    def terms(self, bpm_resolution: float | None = None) -> list[tuple[BeamCondition, float]]:
+        """(test condition, weight) of every difference term of the method.
+
+        bpm_resolution [m]: the published resolution, for the 'bpm' weights."""
+        d, q, t = self.delta, self.charge_ratio, self.detuning
+        w_diff, w_wake, w_disp = self.weight_diff, self.weight_wake, self.weight_disp
+        if self.difference_weights == "bpm":
+            w_diff = w_wake = w_disp = bpm_weight(self.bpm_offset_rms, bpm_resolution)
         m = self.method
         if m == "one-to-one":
             return []
         if m == "DFS":
-            return [(BeamCondition(energy_offset=d), self.weight_diff)]
+            return [(self.energy_beam(d), w_diff)]
         if m == "DFS-quad":
-            return [(BeamCondition(scale_f=1 + d, scale_d=1 + d), self.weight_diff)]
+            return [(BeamCondition(scale_f=1 + t, scale_d=1 + t), w_diff)]
         if m == "WFS":
-            return [(BeamCondition(scale_f=1 + d, scale_d=1 - d), self.weight_diff)]
+            return [(BeamCondition(scale_f=1 + t, scale_d=1 - t), w_diff)]
         if m == "MW":
-            return [(BeamCondition(charge_ratio=q), self.weight_diff)]
+            return [(BeamCondition(charge_ratio=q), w_diff)]
         if m == "DF+WF":
-            return [(BeamCondition(energy_offset=d), self.weight_disp),
-                    (BeamCondition(scale_f=1 + d, scale_d=1 - d), self.weight_wake)]
+            # the seed's Ref. [3]: both chains together (DF) and in opposite directions (WF),
+            # each compared with the nominal beam at nominal charge
+            return [(BeamCondition(scale_f=1 + t, scale_d=1 + t), w_disp),
+                    (BeamCondition(scale_f=1 + t, scale_d=1 - t), w_wake)]
         if m == "MW+DF":
-            return [(BeamCondition(charge_ratio=q), self.weight_wake),
-                    (BeamCondition(energy_offset=d), self.weight_disp)]
+            return [(BeamCondition(charge_ratio=q), w_wake), (self.energy_beam(d), w_disp)]
         if m == "DW":
-            # seed eq. 3: both signs of delta, each compared with the nominal beam
-            return [(BeamCondition(charge_ratio=q, energy_offset=d), self.weight_diff),
-                    (BeamCondition(charge_ratio=q, energy_offset=-d), self.weight_diff)]
+            # seed eq. 3: N/10 at p0 + delta and at p0 - delta, each compared with the nominal beam
+            return [(self.energy_beam(d, q), w_diff), (self.energy_beam(-d, q), w_diff)]
         raise ValueError(m)
+
+
+BPM_RESOLUTION_FLOOR = 0.05e-6  # [m] below this, other reading errors (scale, jitter) dominate
+
+
+def bpm_weight(offset_rms: float, resolution: float | None) -> float:
+    """Weight of a difference term relative to the trajectory term from the BPM
+    errors: the trajectory term's error is offset + noise (variance
+    offset^2 + res^2), a difference of two readings has 2 res^2, so each term
+    is weighted by its inverse variance: (offset^2 + res^2) / (2 res^2). The
+    resolution is floored at BPM_RESOLUTION_FLOOR (a noise-free machine
+    would otherwise give an infinite weight)."""
+    res = max(float(resolution or 0.0), BPM_RESOLUTION_FLOOR)
+    return (offset_rms ** 2 + res ** 2) / (2.0 * res ** 2)
 
 
 def _check_field(f, value) -> None:
@@ -276,11 +334,17 @@ class NoValidReadings(ValueError):
 
 
 def solve_window(blocks: list[tuple[np.ndarray, np.ndarray, float]], svd_cut: float,
-                 tikhonov: float = 0.0) -> np.ndarray:
+                 tikhonov: float = 0.0, bounds: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """Weighted least squares: minimise sum_k w_k |b_k + A_k theta|^2.
 
     Rows with NaN (invalid BPMs) are dropped. SVD with a relative cut (and
-    optional ridge) handles rank-deficient windows. Returns the kick change.
+    optional ridge tikhonov * s_max^2) handles rank-deficient windows.
+    bounds (lo, hi): limits of the kick change; if the free solution leaves
+    them, the problem is solved again with the bounds as constraints
+    (scipy lsq_linear) and a ridge standing in for the cut ((svd_cut s_max)^2
+    if no Tikhonov term is set), rather than clipping the free solution
+    (which is no longer a least-squares optimum and lost the beam).
+    Returns the kick change.
     """
     rows_a, rows_b = [], []
     for a, b, w in blocks:
@@ -302,7 +366,21 @@ def solve_window(blocks: list[tuple[np.ndarray, np.ndarray, float]], svd_cut: fl
     ridge = tikhonov * s[0] ** 2
     inv = np.zeros_like(s)
     inv[keep] = s[keep] / (s[keep] ** 2 + ridge)
-    return -(vt.T * inv) @ (u.T @ b)
+    x = -(vt.T * inv) @ (u.T @ b)
+    if bounds is None:
+        return x
+    lo, hi = (np.asarray(v, dtype=float) for v in bounds)
+    if np.all(x >= lo) and np.all(x <= hi):
+        return x
+    from scipy.optimize import lsq_linear
+
+    ridge_b = ridge if ridge > 0 else (svd_cut * s[0]) ** 2
+    n = A.shape[1]
+    A_aug = np.vstack([A, math.sqrt(ridge_b) * np.eye(n)]) if ridge_b > 0 else A
+    b_aug = np.concatenate([-b, np.zeros(n)]) if ridge_b > 0 else -b
+    # the bounds may be degenerate (lo == hi) for a corrector at its limit
+    hi = np.maximum(hi, lo)
+    return lsq_linear(A_aug, b_aug, bounds=(lo, hi + 1e-300), method="bvls", tol=1e-12).x
 
 
 class _Measurement:
@@ -325,7 +403,8 @@ class _Measurement:
             return
         lay = self.iface.layout
         self.iface.set_condition(bunch_population=lay.nominal_population * c.charge_ratio,
-                                 energy_offset=c.energy_offset, quad_scaling=(c.scale_f, c.scale_d))
+                                 energy_offset=c.energy_offset, quad_scaling=(c.scale_f, c.scale_d),
+                                 energy_offset_mode=c.energy_mode)
         self.current = c
 
     def read(self, c: BeamCondition, upto_bpm: int) -> Acquisition:
@@ -357,7 +436,7 @@ class _Measurement:
         return rx, ry
 
     def model_columns(self, c: BeamCondition, correctors: np.ndarray):
-        rx, ry = self.iface.model.response(c.energy_offset, c.scale_f, c.scale_d)
+        rx, ry = self.iface.model.response(c.energy_offset, c.scale_f, c.scale_d, c.energy_mode)
         return rx[:, correctors], ry[:, correctors]
 
 
@@ -382,7 +461,7 @@ def run_correction(iface: MachineInterface, settings: CorrectionSettings,
             # overlapping corrector is measured once per condition, not twice
             measure_upto = int(wins[w + 1][1][-1]) if w + 1 < len(wins) else int(bpms[-1])
             local = settings.at(float(lay.corrector_s[corr[0]]))
-            terms = local.terms()
+            terms = local.terms(lay.bpm_resolution)
             for it in range(local.iterations):
                 if stop is not None and stop():
                     result.stopped = True
@@ -410,12 +489,15 @@ def run_correction(iface: MachineInterface, settings: CorrectionSettings,
                 for plane, blocks, k in (("x", blocks_x, kx), ("y", blocks_y, ky)):
                     if plane not in planes:
                         continue
+                    bounds = None
+                    if local.bounded:
+                        bounds = ((-limit - k[corr]) / local.gain, (limit - k[corr]) / local.gain)
                     try:
-                        dk = solve_window(blocks, local.svd_cut, local.tikhonov)
+                        dk = solve_window(blocks, local.svd_cut, local.tikhonov, bounds)
                     except NoValidReadings:
                         skipped.append(plane)  # beam lost over the whole window: leave it
                         continue
-                    k[corr] = np.clip(k[corr] + local.gain * dk, -limit, limit)
+                    k[corr] = np.clip(k[corr] + local.gain * dk, -limit, limit)  # rounding only, when bounded
                 meas.set_condition(NOMINAL)
                 iface.set_correctors(x=kx, y=ky)
                 after = iface.acquire(settings.pulses, upto_bpm=last)
@@ -442,7 +524,7 @@ def _finish(result: CorrectionResult, kx, ky, iface):
     result.pulses_used = iface.pulses_used()
     # leave the machine at the nominal condition
     iface.set_condition(bunch_population=iface.layout.nominal_population, energy_offset=0.0,
-                        quad_scaling=(1.0, 1.0))
+                        quad_scaling=(1.0, 1.0), energy_offset_mode="injection")
 
 
 def _rms(v: np.ndarray) -> float:

@@ -10,6 +10,7 @@ interface over `Machine` (studies, tests); the ROS adapter in
 from __future__ import annotations
 
 import abc
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -29,6 +30,8 @@ class MachineState:
     quad_scale_f: float
     quad_scale_d: float
     corrector_revision: int
+    energy_offset_mode: str = "injection"  # settings.ENERGY_OFFSET_MODES
+    rf_scale: float = 1.0  # RF amplitude (beam-loading compensation readback) [1]
 
 
 @dataclass
@@ -68,10 +71,12 @@ class DesignModel:
         self.lattice = lattice if lattice is not None else build_lattice(cfg)
         self._cache: dict = {}
 
-    def response(self, energy_offset: float = 0.0, scale_f: float = 1.0, scale_d: float = 1.0):
-        key = (float(energy_offset), float(scale_f), float(scale_d))
+    def response(self, energy_offset: float = 0.0, scale_f: float = 1.0, scale_d: float = 1.0,
+                 energy_mode: str = "injection"):
+        key = (float(energy_offset), float(scale_f), float(scale_d), energy_mode)
         if key not in self._cache:
-            self._cache[key] = design_response(self.lattice, self.cfg, *key)
+            self._cache[key] = design_response(self.lattice, self.cfg, *key[:3], mode=energy_mode,
+                                               gradient_end=math.inf)
         return self._cache[key]
 
 
@@ -105,8 +110,13 @@ class MachineInterface(abc.ABC):
 
     @abc.abstractmethod
     def set_condition(self, bunch_population: float | None = None, energy_offset: float | None = None,
-                      quad_scaling: tuple[float, float] | None = None) -> None:
-        """Set the beam/optics condition; returns once applied."""
+                      quad_scaling: tuple[float, float] | None = None,
+                      energy_offset_mode: str | None = None) -> None:
+        """Set the beam/optics condition; returns once applied.
+
+        energy_offset_mode (with energy_offset): 'injection' (default; the
+        offset fades as 1/E), 'constant' (the relative momentum offset is the
+        same all along the linac), 'gradient' (see settings.check_energy_offset)."""
 
     @abc.abstractmethod
     def acquire(self, n_pulses: int, upto_bpm: int | None = None) -> Acquisition:
@@ -153,19 +163,22 @@ class InProcessMachine(MachineInterface):
     def correctors(self):
         return self.machine.corrector_kicks()
 
-    def set_condition(self, bunch_population=None, energy_offset=None, quad_scaling=None) -> None:
+    def set_condition(self, bunch_population=None, energy_offset=None, quad_scaling=None,
+                      energy_offset_mode=None) -> None:
         m = self.machine
         if bunch_population is not None:
             m.set_bunch_population(bunch_population)
         if energy_offset is not None:
-            m.set_energy_offset(energy_offset)
+            m.set_energy_offset(energy_offset, mode=energy_offset_mode or "injection",
+                                gradient_scaling_end=math.inf if energy_offset_mode == "gradient" else None)
         if quad_scaling is not None:
             m.set_quad_scaling(*quad_scaling)
         self._settle()
 
     def state(self) -> MachineState:
         c = self.machine.condition
-        return MachineState(c.population, c.energy_offset, c.scale_f, c.scale_d, self.machine.settings_revision)
+        return MachineState(c.population, c.energy_offset, c.scale_f, c.scale_d, self.machine.settings_revision,
+                            c.energy_offset_mode, c.rf_scale)
 
     def acquire(self, n_pulses: int, upto_bpm: int | None = None) -> Acquisition:
         if n_pulses < 1:

@@ -136,20 +136,24 @@ def rf_wavenumber(cfg: MachineConfig) -> float:
     return 2.0 * math.pi * cfg.rf_frequency / C_LIGHT
 
 
-def slice_energy_gain(cfg: MachineConfig, bunch: SlicedBunch, population: float,
-                      gradient: float, length: float) -> np.ndarray:
-    """Energy gain of each slice in one structure [eV]: RF minus beam loading.
+def rf_gain_per_metre(cfg: MachineConfig, bunch: SlicedBunch) -> np.ndarray:
+    """RF energy gain of each slice per metre of structure [eV/m], no beam loading:
+    G cos(phi + k z) (z > 0 is the head, so a positive phase favours the tail)."""
+    return cfg.gradient * np.cos(math.radians(cfg.rf_phase) + rf_wavenumber(cfg) * bunch.z)
 
-    Sign convention: z > 0 is the head; gain = G L cos(phi + k z), so a
-    positive phase gives the tail (z < 0) more energy than the head.
-    """
-    k = rf_wavenumber(cfg)
-    gain = gradient * length * np.cos(math.radians(cfg.rf_phase) + k * bunch.z)
+
+def beam_loss_per_metre(cfg: MachineConfig, bunch: SlicedBunch, population: float) -> np.ndarray:
+    """Energy each slice loses to the longitudinal wake per metre of structure [eV/m]."""
+    return longitudinal_loss(bunch, population, cfg.iris_radius, cfg.cell_gap, cfg.cell_period)
+
+
+def slice_energy_gain(cfg: MachineConfig, bunch: SlicedBunch, population: float) -> np.ndarray:
+    """Energy gain of each slice in one structure of the design [eV]: RF minus
+    beam loading (if the machine's longitudinal wake is on)."""
+    gain = rf_gain_per_metre(cfg, bunch)
     if cfg.longitudinal_wake:
-        loss = longitudinal_loss(bunch.z, population * bunch.slice_weight,
-                                 cfg.iris_radius, cfg.cell_gap, cfg.cell_period)
-        gain = gain - loss * length
-    return gain
+        gain = gain - beam_loss_per_metre(cfg, bunch, population)
+    return gain * cfg.structure_length
 
 
 def _thin_fodo_k(half_cell: float, mu_deg: float) -> float:
@@ -216,7 +220,7 @@ def build_lattice(cfg: MachineConfig, bunch: SlicedBunch | None = None) -> Latti
     if bunch is None:
         bunch = make_bunch(cfg.bunch_length, cfg.cut_tail, cfg.cut_head, cfg.n_slices,
                            cfg.n_energies, cfg.energy_spread)
-    gain = slice_energy_gain(cfg, bunch, cfg.bunch_population, cfg.gradient, cfg.structure_length)
+    gain = slice_energy_gain(cfg, bunch, cfg.bunch_population)
     design_gain = float(np.dot(gain, bunch.slice_weight))
     if design_gain <= 0.0:
         raise ValueError("beam loading exceeds the RF gain: no acceleration")

@@ -19,16 +19,17 @@ pulses against tracking.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from . import kernels
-from .beam import correlated_energy_spread, make_bunch
+from .beam import SlicedBunch, correlated_energy_spread, make_bunch
 from .config import MachineConfig, load_machine_config
 from .errors import Misalignment
-from .lattice import Lattice, build_lattice
+from .lattice import Lattice, beam_loss_per_metre, build_lattice, rf_gain_per_metre
 from .linear_model import ConditionCache
 from .optics import DesignOptics, design_optics, design_response  # noqa: F401 (re-exported)
 from .settings import (ENERGY_OFFSET_MODES, Condition, Limits, SettingError, check_energy_offset,  # noqa: F401
@@ -65,6 +66,17 @@ class Pulse:
     tracked: bool = False  # True if fully tracked, False if from the exact linear model
 
 
+@functools.lru_cache(maxsize=8)
+def design(cfg: MachineConfig) -> tuple[SlicedBunch, Lattice]:
+    """The sliced bunch and the design lattice of a machine configuration.
+
+    Cached: every machine of a study shares its configuration's lattice (it
+    is never modified; only its compiled form is added lazily)."""
+    bunch = make_bunch(cfg.bunch_length, cfg.cut_tail, cfg.cut_head, cfg.n_slices, cfg.n_energies,
+                       cfg.energy_spread)
+    return bunch, build_lattice(cfg, bunch)
+
+
 class Machine:
     """The virtual CLIC main linac.
 
@@ -85,9 +97,7 @@ class Machine:
                  noise_seed: int | None = None, bpm_resolution: float | None = None,
                  background_builds: bool = False):
         self.cfg = load_machine_config(cfg) if isinstance(cfg, str) else cfg
-        self.bunch = make_bunch(self.cfg.bunch_length, self.cfg.cut_tail, self.cfg.cut_head,
-                                self.cfg.n_slices, self.cfg.n_energies, self.cfg.energy_spread)
-        self.lattice: Lattice = build_lattice(self.cfg, self.bunch)
+        self.bunch, self.lattice = design(self.cfg)
         lat = self.lattice
         if isinstance(misalignment, str):
             misalignment = Misalignment.load(misalignment, lat)
@@ -108,7 +118,8 @@ class Machine:
                                          background=background_builds)
         self._kx = np.zeros(lat.n_quads)
         self._ky = np.zeros(lat.n_quads)
-        self._condition = Condition(self.cfg.bunch_population)
+        self._condition = Condition(self.cfg.bunch_population, transverse_wake=self.cfg.transverse_wake,
+                                    longitudinal_wake=self.cfg.longitudinal_wake)
         self._revision = 0
         self._pulse_id = 0
         self._design: DesignOptics | None = None
@@ -164,9 +175,34 @@ class Machine:
         self._revision += 1
         return self._revision
 
+    def rf_scale_for(self, population: float, longitudinal_wake: bool) -> float:
+        """RF amplitude that keeps the mean energy gain per structure at the
+        design value for this bunch population (beam-loading compensation,
+        when the machine has it; else 1)."""
+        if not self.cfg.beam_loading_compensation:
+            return 1.0
+        b, cfg = self.bunch, self.cfg
+        w = b.slice_weight
+        loss = float(w @ beam_loss_per_metre(cfg, b, population)) if longitudinal_wake else 0.0
+        return (self.lattice.design_gain / cfg.structure_length + loss) / float(w @ rf_gain_per_metre(cfg, b))
+
     def set_bunch_population(self, population: float) -> int:
-        """Bunch population [particles per bunch], 0 < N <= 2x nominal."""
-        return self._set_condition(population=check_population(self.limits, population))
+        """Bunch population [particles per bunch], 0 < N <= 2x nominal.
+
+        With beam_loading_compensation (machine file) the RF amplitude
+        follows, so the bunch keeps the design mean energy along the linac
+        (the N/10 test beam is at p0); `condition.rf_scale` is the readback."""
+        p = check_population(self.limits, population)
+        return self._set_condition(population=p, rf_scale=self.rf_scale_for(p, self._condition.longitudinal_wake))
+
+    def set_wakes(self, transverse: bool | None = None, longitudinal: bool | None = None) -> int:
+        """Switch the wakefields on or off for the following pulses (simulation
+        truth studies only: the lattice and misalignments stay the same)."""
+        c = self._condition
+        t = c.transverse_wake if transverse is None else bool(transverse)
+        lw = c.longitudinal_wake if longitudinal is None else bool(longitudinal)
+        return self._set_condition(transverse_wake=t, longitudinal_wake=lw,
+                                   rf_scale=self.rf_scale_for(c.population, lw))
 
     def set_energy_offset(self, delta: float, mode: str = "injection",
                           gradient_scaling_end: float | None = None) -> int:
@@ -182,8 +218,9 @@ class Machine:
 
     def reset_condition(self) -> int:
         """Nominal population, no energy offset, no chain scaling."""
-        return self._set_condition(population=self.cfg.bunch_population, energy_offset=0.0, scale_f=1.0,
-                                   scale_d=1.0)
+        n = self.cfg.bunch_population
+        return self._set_condition(population=n, energy_offset=0.0, scale_f=1.0, scale_d=1.0,
+                                   rf_scale=self.rf_scale_for(n, self._condition.longitudinal_wake))
 
     # --------------------------------------------------------------- internals
     def _track(self, c: Condition, kx, ky, **kw):

@@ -92,8 +92,11 @@ def design_response(lat: Lattice, cfg: MachineConfig, energy_offset: float = 0.0
     e0 = cfg.injection_energy
     if mode == "injection":
         e0 = e0 * (1.0 + energy_offset)
-    else:
+    elif mode == "gradient":
         factor[lat.struct_s < gradient_end] = 1.0 + energy_offset
+    else:  # constant relative offset all along
+        e0 = e0 * (1.0 + energy_offset)
+        factor[:] = 1.0 + energy_offset
     lon = kernels.Longitudinal(chain_strengths(lat, scale_f, scale_d), factor,
                                np.array([lat.design_gain / cfg.structure_length]), np.zeros(1),
                                np.zeros((1, 1)), np.zeros(1, dtype=np.int64), 1)

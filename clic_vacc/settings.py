@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-ENERGY_OFFSET_MODES = ("injection", "gradient")
+ENERGY_OFFSET_MODES = ("injection", "gradient", "constant")
 MAX_ENERGY_OFFSET = 0.1  # |delta| [1]
 QUAD_SCALING_RANGE = (0.5, 1.5)  # per chain [1]
 MAX_POPULATION_FACTOR = 2.0  # bunch population up to 2x nominal
@@ -38,6 +38,9 @@ class Condition:
     gradient_scaling_end: float = 0.0  # [m]
     scale_f: float = 1.0  # F-chain scaling [1]
     scale_d: float = 1.0  # D-chain scaling [1]
+    rf_scale: float = 1.0  # RF amplitude applied to every structure [1] (beam-loading compensation)
+    transverse_wake: bool = True  # simulation switches, for truth studies only
+    longitudinal_wake: bool = True
 
 
 @dataclass(frozen=True)
@@ -122,7 +125,10 @@ def check_energy_offset(limits: Limits, delta, mode: str = "injection", gradient
 
     mode 'injection': the beam enters with E0 (1 + delta) (the offset fades
     as 1/E along the linac); 'gradient': gradients upstream of
-    gradient_scaling_end are scaled by (1 + delta) (the offset grows there).
+    gradient_scaling_end are scaled by (1 + delta) (the offset grows there);
+    'constant': the beam enters with E0 (1 + delta) and the RF is scaled so
+    that every structure gives (1 + delta) times its energy gain, so the
+    relative momentum offset of the bunch is delta all along the linac.
     """
     try:
         d = float(delta)

@@ -26,13 +26,20 @@ from .interface import InProcessMachine
 from .machine import Machine
 
 # Machine B is machine A with other random misalignments: its seeds are offset.
+# A variant (e.g. "B-bane") draws the seeds of its family ("B").
 SEED_OFFSET = {"A": 0, "B": 100_000, "C": 200_000}
+
+
+def machine_seed(machine: str, seed: int) -> int:
+    return SEED_OFFSET.get(machine.split("-")[0], 0) + int(seed)
 
 # Named correction recipes. Values not given use CorrectionSettings defaults.
 RECIPES: dict[str, dict | None] = {
     "pre-aligned": None,  # no beam-based correction: the survey-aligned machine
     "one-to-one": dict(method="one-to-one"),
-    "DF+WF": dict(method="DF+WF"),
+    # the seed's Ref. [3]: both chains detuned together and in opposite directions, nominal
+    # charge, each difference term weighted by its inverse noise variance (BPM offset/resolution)
+    "DF+WF": dict(method="DF+WF", difference_weights="bpm"),
     "DFS": dict(method="DFS"),
     "WFS": dict(method="WFS"),
     "MW": dict(method="MW"),
@@ -76,7 +83,7 @@ def run_task(task: Task | dict) -> dict:
         task = Task(**task)
     t0 = time.perf_counter()
     cfg = load_machine_config(task.machine, **task.machine_overrides)
-    seed = SEED_OFFSET.get(task.machine, 0) + int(task.seed)
+    seed = machine_seed(task.machine, task.seed)
     # the noise stream depends on the task too, so methods do not share noise
     noise_seed = int(task.key[:8], 16)
     machine = Machine(cfg, seed=seed, noise_seed=noise_seed, bpm_resolution=task.bpm_resolution)
@@ -95,13 +102,15 @@ def run_task(task: Task | dict) -> dict:
             run_correction(iface, settings, progress=progress)
         except Exception as exc:  # a diverging run is a result, not a crash of the study
             error = f"{type(exc).__name__}: {exc}"
-    s, ex, ey = machine.emittance_profile()
+    out, _ = machine.track_truth()
+    s, ex, ey = machine.lattice.bpm_s, out.emittance_x, out.emittance_y
     step = max(1, len(s) // 64)
     out = dict(dataclasses.asdict(task), key=task.key, machine_seed=seed,
                emittance_x_initial=ex0, emittance_y_initial=ey0,
                emittance_x=_nan_to_none(ex[-1]), emittance_y=_nan_to_none(ey[-1]),
                profile_s=s[::step].tolist(), profile_y=[_nan_to_none(v) for v in ey[::step]],
                profile_x=[_nan_to_none(v) for v in ex[::step]],
+               transmission=float(out.transmission[-1]),
                pulses=iface.pulses_used(), windows=len(history), history=history,
                wall_s=time.perf_counter() - t0, error=error)
     return out

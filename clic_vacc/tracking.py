@@ -15,7 +15,7 @@ from .beam import SlicedBunch
 from .config import MachineConfig
 from .constants import ELECTRON_REST_ENERGY
 from .errors import Misalignment
-from .lattice import Lattice, slice_energy_gain
+from .lattice import Lattice, beam_loss_per_metre, rf_gain_per_metre
 from .optics import chain_strengths
 from .settings import Condition
 from .wakes import transverse_wake_matrix
@@ -36,19 +36,23 @@ class Tracker:
     def longitudinal(self, c: Condition) -> tuple[kernels.Longitudinal, np.ndarray]:
         """Kernel inputs fixed by the condition and the initial macroparticle energies [eV]."""
         cfg, lat, b = self.cfg, self.lattice, self.bunch
-        L = cfg.structure_length
-        rf = slice_energy_gain(cfg.replace(longitudinal_wake=False), b, c.population, cfg.gradient, L) / L
-        loss = rf - slice_energy_gain(cfg, b, c.population, cfg.gradient, L) / L
-        factor = np.ones(lat.n_structures)
+        rf = rf_gain_per_metre(cfg, b)
+        loss = beam_loss_per_metre(cfg, b, c.population) if c.longitudinal_wake else np.zeros(b.n_slices)
+        factor = np.full(lat.n_structures, c.rf_scale)
         e0 = cfg.injection_energy * (1.0 + b.macro_energy_offset())
+        d = c.energy_offset
         if c.energy_offset_mode == "injection":
-            e0 = e0 * (1.0 + c.energy_offset)
-        else:
-            factor[lat.struct_s < c.gradient_scaling_end] = 1.0 + c.energy_offset
-        if cfg.transverse_wake:
+            e0 = e0 * (1.0 + d)
+        elif c.energy_offset_mode == "gradient":
+            factor[lat.struct_s < c.gradient_scaling_end] *= 1.0 + d
+        else:  # constant: (1 + delta) times the energy and times every structure's mean gain
+            e0 = e0 * (1.0 + d)
+            w = b.slice_weight
+            factor[:] = (1.0 + d) * c.rf_scale - d * float(w @ loss) / float(w @ rf)
+        if cfg.transverse_wake and c.transverse_wake:
             # per unit charge fraction, so the kernel can sum weight-scaled offsets
-            wake = transverse_wake_matrix(b.z, c.population * b.slice_weight,
-                                          cfg.iris_radius, cfg.cell_gap, cfg.cell_period) / b.slice_weight[None, :]
+            wake = transverse_wake_matrix(b, c.population, cfg.iris_radius, cfg.cell_gap,
+                                          cfg.cell_period) / b.slice_weight[None, :]
         else:
             wake = np.zeros((b.n_slices, b.n_slices))
         lon = kernels.Longitudinal(chain_strengths(lat, c.scale_f, c.scale_d), factor, rf, loss, wake,
@@ -83,7 +87,7 @@ class Tracker:
         beam = self.initial_beam(e0)
         out = kernels.empty_bpm_out(lat.n_bpms)
         snap = np.zeros((lat.n_quads, e0.size)) if want_snap else np.zeros((1, 1))
-        cl = lat.compiled()
+        cl = lat.compiled(self.cfg.wake_kicks)
         arrays = cl.arrays if upto_bpm is None else cl.upto(int(cl.bpm_action[upto_bpm]) + 1)
         kicks = kernels.Kicks(np.asarray(kicks_x, dtype=float) * lat.quad_energy,
                               np.asarray(kicks_y, dtype=float) * lat.quad_energy)

@@ -37,5 +37,7 @@ parameters:
   corrector_limit: {value: 1.0e-4, unit: rad, status: chosen, why: "about 20x the kick needed for a 10 um quadrupole offset at injection"}
   transverse_wake: {value: true, unit: "1", status: chosen, why: "Bane's fit (physics.md section 3)"}
   longitudinal_wake: {value: true, unit: "1", status: chosen, why: "Bane's fit (physics.md section 3)"}
+  wake_kicks: {value: 1, unit: "1", status: chosen, why: "transverse wake kicks (and energy-gain steps) per structure; convergence checked in docs/validation.md"}
+  beam_loading_compensation: {value: true, unit: "1", status: chosen, why: "a bunch-population change rescales the RF amplitude so the mean energy along the linac stays the design one, as an operator does: the N/10 test beam is then at p0 (seed)"}
   linear_cache: {value: true, unit: "1", status: chosen, why: "pulses reuse exact linear responses for a fixed longitudinal condition"}
   linear_guard: {value: 0.1e-3, unit: m, status: chosen, why: "pulses whose BPM centroids exceed this are tracked, not taken from the linear model; uncorrected machines start losing tail charge at 0.35-0.45 mm centroid, so 0.1 mm keeps a margin of about 4"}
