@@ -1,8 +1,8 @@
 """MCAP recorder node: ``ros2 bag record`` (MCAP storage) for clic_vacc.
 
 Records a list of topics, or every topic it discovers (``--all``), into one
-rosbag2-compatible MCAP file per run (see ``clic_vacc.mcap_log`` and
-docs/mcap_format.md)::
+rosbag2-compatible MCAP file per run (written by
+``clic_vacc_nodes.rosbag2_writer``; see docs/mcap_format.md)::
 
     recorder --all --log-dir out/logs                # out/logs/clic_vacc_<YYYYmmdd_HHMMSS>.mcap
     recorder -o run.mcap --topics /clic/bpm /clic/layout
@@ -15,7 +15,7 @@ Behaviour follows rosbag2's recorder:
   never deserialized.
 * Requested QoS adapts to the offers: best effort if any publisher is best
   effort, transient_local if all publishers are (so latched messages already
-  published are received), see ``ros_schema.recording_qos``.
+  published are received), see ``ros_qos.recording_qos``.
 * The publishers' offered QoS profiles and the type hash go into the channel
   metadata, so replay can offer the same QoS.
 * SIGINT/SIGTERM end the recording cleanly: the file is closed with its
@@ -43,8 +43,8 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.topic_or_service_is_hidden import topic_or_service_is_hidden
 
-from clic_vacc.mcap_log import DEFAULT_CHUNK_SIZE, DEFAULT_FLUSH_INTERVAL_S, Ros2McapWriter
-from clic_vacc_nodes import ros_schema
+from clic_vacc_nodes import ros_qos, ros_schema
+from clic_vacc_nodes.rosbag2_writer import DEFAULT_CHUNK_SIZE, DEFAULT_FLUSH_INTERVAL_S, Ros2McapWriter
 
 __all__ = ["McapRecorder", "default_log_path", "main"]
 
@@ -192,8 +192,8 @@ class McapRecorder(Node):
         # installed .json gives the same for the same type version.
         reported = str(publishers[0].topic_type_hash or "")
         type_hash = reported if reported.startswith("RIHS01_") else ros_schema.type_hash(type_name)
-        offered = [ros_schema.qos_to_dict(p.qos_profile) for p in publishers]
-        qos = ros_schema.recording_qos([p.qos_profile for p in publishers], depth=self.queue_depth)
+        offered = [ros_qos.qos_to_dict(p.qos_profile) for p in publishers]
+        qos = ros_qos.recording_qos([p.qos_profile for p in publishers], depth=self.queue_depth)
         self._writer.add_topic(topic, type_name, definition, type_hash, offered,
                                schema_encoding=encoding)
 

@@ -4,7 +4,7 @@
 
 * Every topic is republished with the QoS its publishers offered when it was
   recorded (channel metadata ``offered_qos_profiles``), adapted like rosbag2
-  does (``ros_schema.playback_qos``): same reliability/durability/deadline/
+  does (``ros_qos.playback_qos``): same reliability/durability/deadline/
   liveliness, history keep_last(10).  A latched (transient_local) topic is
   therefore latched again.
 * Messages are published raw: the recorded CDR bytes go out unchanged
@@ -32,7 +32,7 @@ from rclpy.node import Node
 from rclpy.qos import ReliabilityPolicy
 
 from clic_vacc.mcap_log import log_summary, read_log
-from clic_vacc_nodes import ros_schema
+from clic_vacc_nodes import ros_qos, ros_schema
 
 __all__ = ["McapReplayer", "main"]
 
@@ -57,7 +57,7 @@ class McapReplayer(Node):
     """
 
     def __init__(self, path: str, *, rate: float = 1.0, topics: Optional[Iterable[str]] = None,
-                 queue_depth: int = ros_schema.DEFAULT_HISTORY_DEPTH,
+                 queue_depth: int = ros_qos.DEFAULT_HISTORY_DEPTH,
                  node_name: str = "mcap_replay", **node_kwargs):
         super().__init__(node_name, **node_kwargs)
         if rate < 0:
@@ -80,11 +80,11 @@ class McapReplayer(Node):
             qos_yaml = info.channel_metadata.get("offered_qos_profiles") or ""
             try:
                 offered = yaml.safe_load(qos_yaml) or []
-                qos = ros_schema.playback_qos(offered, depth=queue_depth)
+                qos = ros_qos.playback_qos(offered, depth=queue_depth)
             except Exception as exc:  # e.g. a foreign log with odd QoS text
                 self.get_logger().warning(
                     f"{topic}: unreadable offered_qos_profiles ({exc}); using rosbag2's default")
-                qos = ros_schema.playback_qos([], depth=queue_depth)
+                qos = ros_qos.playback_qos([], depth=queue_depth)
             self._publishers_by_topic[topic] = self.create_publisher(msg_type, topic, qos)
             self.get_logger().info(
                 f"replaying {topic} [{info.type_name}] ({info.message_count} msgs; "
@@ -161,7 +161,7 @@ def _parse_args(argv: Sequence[str]) -> argparse.Namespace:
     ap.add_argument("--wait-subscribers", type=float, default=0.0, metavar="SECONDS",
                     help="before playing, wait up to this long for every topic "
                          "to have a subscriber")
-    ap.add_argument("--queue-depth", type=int, default=ros_schema.DEFAULT_HISTORY_DEPTH,
+    ap.add_argument("--queue-depth", type=int, default=ros_qos.DEFAULT_HISTORY_DEPTH,
                     help="publisher history depth (default 10, as rosbag2)")
     ap.add_argument("--linger", type=float, default=1.0, metavar="SECONDS",
                     help="at the end, wait up to this long for reliable subscribers to "

@@ -1,7 +1,7 @@
 """MCAP log format: rosbag2 (Jazzy) layout, third-party readers, crash recovery.
 
 Messages are made with rclpy's serialize_message (through
-ros_schema.serialize_cdr, which drops the junk tail rmw_fastrtps leaves on
+test/ros_cdr.serialize_cdr, which drops the junk tail rmw_fastrtps leaves on
 some types); no node is needed except for the live-topic test, which runs in
 an isolated domain.
 """
@@ -21,14 +21,11 @@ import numpy as np
 import pytest
 import yaml
 
-from clic_vacc.mcap_log import (
-    Ros2McapWriter,
-    log_summary,
-    qos_profiles_yaml,
-    read_log,
-    read_rosbag2_metadata,
-)
-from clic_vacc_nodes import ros_schema
+from clic_vacc.mcap_log import log_summary, read_log, read_rosbag2_metadata
+from clic_vacc_nodes import ros_qos, ros_schema
+from clic_vacc_nodes.ros_qos import qos_profiles_yaml
+from clic_vacc_nodes.rosbag2_writer import Ros2McapWriter
+from ros_cdr import cdr_size, serialize_cdr
 
 SEP = "=" * 80
 QOS_KEYS = ["history", "depth", "reliability", "durability", "deadline", "lifespan",
@@ -94,10 +91,10 @@ def _qos_dicts(kind):
     from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 
     if kind == "sensor":
-        return [ros_schema.qos_to_dict(qos_profile_sensor_data)]
+        return [ros_qos.qos_to_dict(qos_profile_sensor_data)]
     latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
-    return [ros_schema.qos_to_dict(latched)]
+    return [ros_qos.qos_to_dict(latched)]
 
 
 def write_sample_log(path, n=20, **writer_kw):
@@ -112,7 +109,7 @@ def write_sample_log(path, n=20, **writer_kw):
         for i in range(n):
             for k, (topic, typ, make) in enumerate(TOPICS):
                 msg = make(i)
-                cdr = ros_schema.serialize_cdr(msg)
+                cdr = serialize_cdr(msg)
                 t = t0 + (i * len(TOPICS) + k) * 1_000_000
                 w.write(topic, cdr, t, publish_time_ns=t - 500)
                 written.append((topic, typ, msg, cdr, t))
@@ -198,7 +195,7 @@ def test_rosbag2_layout(tmp_path):
 def test_qos_yaml_format():
     from rclpy.qos import QoSProfile
 
-    d = ros_schema.qos_to_dict(QoSProfile(depth=7))
+    d = ros_qos.qos_to_dict(QoSProfile(depth=7))
     text = qos_profiles_yaml([d])
     # yaml-cpp block style as rosbag2 writes it; no trailing newline
     assert text.startswith("- history: keep_last\n  depth: 7\n  reliability: reliable\n")
@@ -486,8 +483,8 @@ def test_live_topic_hash_and_cdr_bytes(isolated_ros_env):
             executor.spin_once(timeout_sec=0.05)
         for topic, msg in cases:
             wire = received[topic]
-            mine = ros_schema.serialize_cdr(msg)
-            assert len(mine) == len(wire) == ros_schema.cdr_size(msg), topic
+            mine = serialize_cdr(msg)
+            assert len(mine) == len(wire) == cdr_size(msg), topic
             assert deserialize_message(mine, type(msg)) == msg
         executor.shutdown()
         node.destroy_node()
@@ -507,7 +504,7 @@ def _small_log(path, n, compression):
         w.add_topic("/clic/bpm", FLOAT_ARRAY, ros_schema.message_definition(FLOAT_ARRAY),
                     ros_schema.type_hash(FLOAT_ARRAY), _qos_dicts("sensor"))
         for i in range(n):
-            cdr = ros_schema.serialize_cdr(_float_array(i))
+            cdr = serialize_cdr(_float_array(i))
             w.write("/clic/bpm", cdr, 1000 + i)
             out.append((cdr, 1000 + i))
     return out
@@ -552,15 +549,17 @@ def test_truncated_file_recovers_complete_chunks(tmp_path, compression):
 
 _KILLED_WRITER = textwrap.dedent("""\
     import sys, time
+    sys.path.insert(0, sys.argv[2])  # test/, for ros_cdr
     from std_msgs.msg import Float64MultiArray
-    from clic_vacc.mcap_log import Ros2McapWriter
+    from clic_vacc_nodes.rosbag2_writer import Ros2McapWriter
     from clic_vacc_nodes import ros_schema
+    from ros_cdr import serialize_cdr
     T = "std_msgs/msg/Float64MultiArray"
     w = Ros2McapWriter(sys.argv[1], chunk_size=1 << 20, flush_interval_s=0.05)
     w.add_topic("/x", T, ros_schema.message_definition(T), ros_schema.type_hash(T), [])
     i = 0
     while True:
-        w.write("/x", ros_schema.serialize_cdr(Float64MultiArray(data=[float(i)] * 8)), 1000 + i)
+        w.write("/x", serialize_cdr(Float64MultiArray(data=[float(i)] * 8)), 1000 + i)
         i += 1
         if i % 50 == 0:
             w.flush()
@@ -574,7 +573,8 @@ def test_sigkill_mid_run_keeps_flushed_messages(tmp_path, isolated_ros_env):
     from std_msgs.msg import Float64MultiArray
 
     path = tmp_path / "killed.mcap"
-    proc = subprocess.Popen([sys.executable, "-c", _KILLED_WRITER, str(path)],
+    proc = subprocess.Popen([sys.executable, "-c", _KILLED_WRITER, str(path),
+                             str(Path(__file__).parent)],
                             env=isolated_ros_env, stdout=subprocess.PIPE, text=True)
     flushed = 0
     try:
@@ -639,10 +639,10 @@ def test_sigint_during_a_write_loses_nothing(tmp_path, monkeypatch):
 
     from mcap.reader import make_reader
 
-    from clic_vacc import mcap_log
+    from clic_vacc_nodes import rosbag2_writer
 
     path = str(tmp_path / "interrupted.mcap")
-    w = mcap_log.Ros2McapWriter(path, chunk_size=1024)
+    w = rosbag2_writer.Ros2McapWriter(path, chunk_size=1024)
     w.add_topic("/t", "std_msgs/msg/String", "string data\n", "RIHS01_" + "0" * 64, [])
     real_write = _os.write
     calls = {"n": 0}
@@ -653,11 +653,11 @@ def test_sigint_during_a_write_loses_nothing(tmp_path, monkeypatch):
             _os.kill(_os.getpid(), _signal.SIGINT)  # arrives in the middle of a chunk write
         return real_write(fd, data)
 
-    monkeypatch.setattr(mcap_log.os, "write", write_with_signal)
+    monkeypatch.setattr(rosbag2_writer.os, "write", write_with_signal)
     with pytest.raises(KeyboardInterrupt):
         for i in range(1000):
             w.write("/t", b"\x00\x01\x00\x00" + (8).to_bytes(4, "little") + b"message\x00", i)
-    monkeypatch.setattr(mcap_log.os, "write", real_write)
+    monkeypatch.setattr(rosbag2_writer.os, "write", real_write)
     assert calls["n"] >= 5
     w.close()
     with open(path, "rb") as fh:
@@ -665,3 +665,32 @@ def test_sigint_during_a_write_loses_nothing(tmp_path, monkeypatch):
         summary = reader.get_summary()  # found through the footer's offsets
         read = sum(1 for _ in reader.iter_messages())  # through the chunk indexes
     assert summary.statistics.message_count == read == w.message_count
+
+
+def test_signal_handlers_swapped_once_per_writer(tmp_path, monkeypatch):
+    """The deferring handlers go in when a writer is created and come out when
+    the last open writer closes; writes never touch the handlers (that cost
+    ~20 us a message), and a signal between writes is handled at once."""
+    import signal as _signal
+
+    original = _signal.getsignal(_signal.SIGINT)
+    assert callable(original)
+    w1 = Ros2McapWriter(tmp_path / "a.mcap")
+    w1.add_topic("/t", "std_msgs/msg/String", "string data\n", "RIHS01_" + "0" * 64, [])
+    installed = _signal.getsignal(_signal.SIGINT)
+    assert installed != original
+    calls = []
+    real_signal = _signal.signal
+    monkeypatch.setattr(_signal, "signal", lambda *a: calls.append(a) or real_signal(*a))
+    for i in range(200):
+        w1.write("/t", b"\x00\x01\x00\x00\x01\x00\x00\x00\x00", i)
+    assert calls == []
+    w2 = Ros2McapWriter(tmp_path / "b.mcap")  # a second writer shares the handlers
+    assert _signal.getsignal(_signal.SIGINT) == installed and calls == []
+    with pytest.raises(KeyboardInterrupt):  # outside a write: not deferred
+        _signal.raise_signal(_signal.SIGINT)
+    w1.close()
+    assert _signal.getsignal(_signal.SIGINT) == installed  # w2 still open
+    w2.close()
+    assert _signal.getsignal(_signal.SIGINT) == original
+    assert log_summary(tmp_path / "a.mcap").message_count == 200

@@ -14,7 +14,7 @@ import pytest
 import yaml
 
 from clic_vacc.mcap_log import log_summary, read_log, read_rosbag2_metadata
-from clic_vacc_nodes import ros_schema
+from clic_vacc_nodes import ros_qos
 
 INFINITE = {"sec": 9223372036, "nsec": 854775807}
 
@@ -46,13 +46,13 @@ def _profiles():
 
 def test_qos_dict_roundtrip():
     for qos in _profiles():
-        d = ros_schema.qos_to_dict(qos)
+        d = ros_qos.qos_to_dict(qos)
         assert list(d) == ["history", "depth", "reliability", "durability", "deadline",
                            "lifespan", "liveliness", "liveliness_lease_duration",
                            "avoid_ros_namespace_conventions"]
-        assert ros_schema.qos_from_dict(d) == qos
-        assert ros_schema.qos_from_dict(yaml.safe_load(yaml.safe_dump(d))) == qos
-    last = ros_schema.qos_to_dict(_profiles()[-1])
+        assert ros_qos.qos_from_dict(d) == qos
+        assert ros_qos.qos_from_dict(yaml.safe_load(yaml.safe_dump(d))) == qos
+    last = ros_qos.qos_to_dict(_profiles()[-1])
     assert last["history"] == "keep_all" and last["liveliness"] == "manual_by_topic"
     assert last["deadline"] == {"sec": 1, "nsec": 5}
     assert last["lifespan"] == INFINITE  # RMW_DURATION_INFINITE as rosbag2 writes it
@@ -65,7 +65,7 @@ def test_qos_from_dict_accepts_old_and_legacy_values():
           "deadline": {"sec": 2147483647, "nsec": 4294967295},  # Fast DDS Foxy "infinity"
           "lifespan": {"sec": 0, "nsec": 0}, "liveliness": 1,
           "liveliness_lease_duration": INFINITE, "avoid_ros_namespace_conventions": False}
-    q = ros_schema.qos_from_dict(v8)
+    q = ros_qos.qos_from_dict(v8)
     assert q.history == HistoryPolicy.UNKNOWN
     assert q.reliability == ReliabilityPolicy.BEST_EFFORT
     assert q.durability == DurabilityPolicy.TRANSIENT_LOCAL
@@ -78,7 +78,7 @@ def test_recording_and_playback_qos_rules():
 
     reliable = QoSProfile(depth=10)
     latched = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL)
-    rq = ros_schema.recording_qos
+    rq = ros_qos.recording_qos
     assert rq([reliable]).reliability == ReliabilityPolicy.RELIABLE
     assert rq([reliable, qos_profile_sensor_data]).reliability == ReliabilityPolicy.BEST_EFFORT
     assert rq([latched]).durability == DurabilityPolicy.TRANSIENT_LOCAL
@@ -86,15 +86,15 @@ def test_recording_and_playback_qos_rules():
     assert rq([reliable], depth=123).depth == 123
 
     # publishers report history "unknown", depth 0: playback resets history
-    offered = ros_schema.qos_to_dict(latched)
+    offered = ros_qos.qos_to_dict(latched)
     offered.update(history="unknown", depth=0)
-    pq = ros_schema.playback_qos([offered, offered])
+    pq = ros_qos.playback_qos([offered, offered])
     assert (pq.history, pq.depth) == (HistoryPolicy.KEEP_LAST, 10)
     assert pq.durability == DurabilityPolicy.TRANSIENT_LOCAL
-    mixed = ros_schema.playback_qos([offered, ros_schema.qos_to_dict(qos_profile_sensor_data)])
+    mixed = ros_qos.playback_qos([offered, ros_qos.qos_to_dict(qos_profile_sensor_data)])
     assert mixed.reliability == ReliabilityPolicy.RELIABLE
     assert mixed.durability == DurabilityPolicy.VOLATILE
-    assert ros_schema.playback_qos([]).reliability == ReliabilityPolicy.RELIABLE
+    assert ros_qos.playback_qos([]).reliability == ReliabilityPolicy.RELIABLE
 
 
 # ---------------------------------------------------------------------------
