@@ -39,6 +39,7 @@ setup(
             "recorder = clic_vacc_nodes.recorder:main",
             "replay = clic_vacc_nodes.replay:main",
             "clic_vacc = clic_vacc.cli:main",
+            "recover = clic_vacc.cli:recover_main",
         ],
     },
 )

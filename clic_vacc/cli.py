@@ -8,6 +8,8 @@ Commands:
   summary re-make the summary and plots of a study directory
   export  write a built machine as JSON or CSV tables
   report  plots from an MCAP log of a ROS run
+  recover rewrite an MCAP log cut short by a crash into a complete one
+          (also installed as `recover`: ros2 run clic_vacc recover IN OUT)
 """
 from __future__ import annotations
 
@@ -150,6 +152,13 @@ def cmd_report(args) -> int:
     return 0
 
 
+def cmd_recover(args) -> int:
+    from .mcap_recover import recover_log
+
+    print(recover_log(args.input, args.output, force=args.force).line())
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="clic_vacc", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -203,6 +212,15 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("log", help="the .mcap file")
     sp.add_argument("--out", default="out/report")
     sp.set_defaults(fn=cmd_report)
+
+    sp = sub.add_parser("recover", help="rewrite an MCAP log cut short by a crash into a complete one",
+                        description="Copy every schema, channel, message and metadata record of IN up to "
+                                    "its last complete chunk into OUT, with a summary section, so that "
+                                    "rosbags, mcap, ros2 bag and Foxglove read it. IN is never modified.")
+    sp.add_argument("input", metavar="IN", help="the cut .mcap file")
+    sp.add_argument("output", metavar="OUT", help="the complete .mcap file to write")
+    sp.add_argument("--force", action="store_true", help="overwrite OUT if it exists")
+    sp.set_defaults(fn=cmd_recover)
     return p
 
 
@@ -216,6 +234,11 @@ def main(argv=None) -> int:
     except (ValueError, OSError, json.JSONDecodeError) as exc:  # ConfigError, SettingError are ValueErrors
         print(f"clic_vacc {args.command}: error: {exc}", file=sys.stderr)
         return 2
+
+
+def recover_main(argv=None) -> int:
+    """The `recover` executable (`ros2 run clic_vacc recover IN OUT`)."""
+    return main(["recover", *(sys.argv[1:] if argv is None else argv)])
 
 
 if __name__ == "__main__":

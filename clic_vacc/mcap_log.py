@@ -167,6 +167,7 @@ class _ScanResult:
     good_offset: int = 0              # bytes of the file read successfully
     chunks: int = 0                   # complete, CRC-valid chunks read
     messages: int = 0                 # messages yielded by read_log
+    compression: Optional[str] = None  # of the first complete chunk ("" = none)
 
 
 def _scan_records(path: str, result: _ScanResult) -> Iterator[Any]:
@@ -193,6 +194,8 @@ def _scan_records(path: str, result: _ScanResult) -> Iterator[Any]:
             result.good_offset = src.offset
             if inner is not None:
                 result.chunks += 1
+                if result.compression is None:
+                    result.compression = record.compression
                 yield from inner
                 continue
             if isinstance(record, Footer):
