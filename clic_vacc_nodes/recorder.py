@@ -19,7 +19,9 @@ Behaviour follows rosbag2's recorder:
 * The publishers' offered QoS profiles and the type hash go into the channel
   metadata, so replay can offer the same QoS.
 * SIGINT/SIGTERM end the recording cleanly: the file is closed with its
-  summary.  A crash loses at most about one flush interval (1 s).
+  summary.  A crash (SIGKILL) loses at most one flush interval (0.5 s)
+  plus one flush-timer period (0.1 s); ``clic_vacc recover`` makes the cut
+  file complete again.
 
 The node can also be embedded, e.g. in a simulator process::
 
@@ -53,6 +55,7 @@ __all__ = ["McapRecorder", "default_log_path", "main"]
 # so we keep more.  Memory is only used while the recorder lags.
 DEFAULT_QUEUE_DEPTH = 1000
 DISCOVERY_PERIOD_S = 0.5
+FLUSH_TIMER_PERIOD_S = 0.1  # flushes the last chunk when messages stop coming
 _SEQ_UNSUPPORTED = (1 << 64) - 1  # RMW_MESSAGE_INFO_SEQUENCE_NUMBER_UNSUPPORTED
 
 
@@ -129,7 +132,7 @@ class McapRecorder(Node):
         # Also flushes when messages stop coming (writer flushes only on write).
         if flush_interval_s:
             self._flush_timer = self.create_timer(
-                min(flush_interval_s, 0.25), self._writer.flush_if_due)
+                min(flush_interval_s, FLUSH_TIMER_PERIOD_S), self._writer.flush_if_due)
 
     # -- public ----------------------------------------------------------
     @property

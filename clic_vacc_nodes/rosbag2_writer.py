@@ -63,7 +63,9 @@ from clic_vacc_nodes.ros_qos import qos_profiles_yaml
 __all__ = ["DEFAULT_CHUNK_SIZE", "DEFAULT_FLUSH_INTERVAL_S", "LIBRARY", "Ros2McapWriter"]
 
 LIBRARY = f"clic_vacc_nodes.rosbag2_writer; {_MCAP_LIBRARY}"
-DEFAULT_FLUSH_INTERVAL_S = 1.0
+# A SIGKILL loses the chunk being built: at most this long (plus the caller's
+# flush timer period when messages stop) of messages.
+DEFAULT_FLUSH_INTERVAL_S = 0.5
 
 _COMPRESSION = {
     "zstd": CompressionType.ZSTD,
