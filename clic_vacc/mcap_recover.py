@@ -70,10 +70,15 @@ class RecoveryReport:
         """One-line account for the command line."""
         span = ((self.end_ns - self.start_ns) / 1e9
                 if self.start_ns is not None and self.end_ns is not None else 0.0)
-        state = ("input was complete" if self.complete else
-                 f"input cut after byte {self.read_bytes} of {self.input_bytes}"
-                 + (f" ({self.stopped_by})" if self.stopped_by else ""))
-        return (f"recovered {self.messages} messages on {self.topics} topics ({span:.3f} s, "
+        if self.complete:
+            state = "the input was complete"
+        elif self.read_bytes == self.input_bytes:
+            state = "the input ends after its last complete record (no summary)"
+        else:
+            state = (f"the input is unreadable after byte {self.read_bytes} of {self.input_bytes}"
+                     + (f" ({self.stopped_by})" if self.stopped_by else ""))
+        topics = f"{self.topics} topic" + ("" if self.topics == 1 else "s")
+        return (f"recovered {self.messages} messages on {topics} ({span:.3f} s, "
                 f"{self.chunks} chunks) from {self.input_path}; {state}; wrote {self.output_path}")
 
 
