@@ -4,7 +4,8 @@
   rosbag2 stores in ``offered_qos_profiles`` (metadata version 9).
 * ``qos_profiles_yaml``: the ``offered_qos_profiles`` channel-metadata string.
 * ``recording_qos`` / ``playback_qos``: rosbag2's rules for the QoS a recorder
-  requests and a player offers.
+  requests and a player offers; ``receives_from``: whether a request matches
+  an offer.
 
 Only rclpy.qos/duration are imported (no node or context is needed).
 """
@@ -28,6 +29,7 @@ __all__ = [
     "qos_from_dict",
     "qos_profiles_yaml",
     "recording_qos",
+    "receives_from",
     "playback_qos",
 ]
 
@@ -152,6 +154,19 @@ def recording_qos(offered: Iterable[QoSProfile], depth: int = DEFAULT_HISTORY_DE
     else:
         qos.durability = DurabilityPolicy.VOLATILE
     return qos
+
+
+def receives_from(requested: QoSProfile, offered: QoSProfile) -> bool:
+    """Whether a subscription with ``requested`` QoS matches a publisher
+    offering ``offered``, for a request made by ``recording_qos`` (default
+    deadline, lifespan and liveliness, which match any offer): a reliable
+    request needs a reliable offer, a transient_local one a transient_local
+    offer."""
+    if (requested.reliability == ReliabilityPolicy.RELIABLE
+            and offered.reliability != ReliabilityPolicy.RELIABLE):
+        return False
+    return not (requested.durability == DurabilityPolicy.TRANSIENT_LOCAL
+                and offered.durability != DurabilityPolicy.TRANSIENT_LOCAL)
 
 
 def _effectively_same(a: QoSProfile, b: QoSProfile) -> bool:

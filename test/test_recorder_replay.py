@@ -5,14 +5,17 @@ its own rclpy Context, so it cannot see or disturb other tests' nodes.
 """
 from __future__ import annotations
 
+import math
 import signal
 import subprocess
 import sys
+import textwrap
 import time
 
 import pytest
 import yaml
 
+import ros_helpers
 from clic_vacc.mcap_log import log_summary, read_log, read_rosbag2_metadata
 from clic_vacc_nodes import ros_qos
 
@@ -210,6 +213,51 @@ def test_recorder_in_process_all_topics(tmp_path, ros_context):
         [_bpm_msg(i) for i in range(10)]
 
 
+def test_early_subscription_adapts_to_the_publishers(tmp_path, ros_context):
+    """Topics with subscribers but no publisher are subscribed at once with the
+    subscribers' QoS (reliable / transient_local here); a latched publisher
+    that appears later is recorded with its offered QoS, and a best-effort
+    publisher the early reliable subscription cannot hear makes the recorder
+    resubscribe best effort."""
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from std_msgs.msg import Float64MultiArray
+
+    from clic_vacc_nodes.recorder import McapRecorder
+
+    reliable, latched_topic = "/early/reliable", "/early/latched"
+    node = rclpy.create_node("listener", context=ros_context)
+    node.create_subscription(Float64MultiArray, reliable, lambda m: None, 10)
+    node.create_subscription(Float64MultiArray, latched_topic, lambda m: None, _qos("layout"))
+    rec = McapRecorder(str(tmp_path / "early.mcap"), all_topics=True,
+                       exclude=["/rosout", "/parameter_events"], context=ros_context)
+    executor = SingleThreadedExecutor(context=ros_context)
+    executor.add_node(rec)
+    executor.add_node(node)
+    try:
+        # subscribed at construction (no publisher yet), but no channel
+        assert node.count_subscribers(reliable) == 2 and node.count_subscribers(latched_topic) == 2
+        assert rec.recorded_topics == {}
+        latched = node.create_publisher(Float64MultiArray, latched_topic, _qos("layout"))
+        latched.publish(_bpm_msg(1))
+        best_effort = node.create_publisher(Float64MultiArray, reliable, _qos("bpm"))
+        _spin_until(executor, lambda: best_effort.get_subscription_count() >= 1, 10,
+                    "the recorder to resubscribe best effort")
+        for i in range(10):
+            best_effort.publish(_bpm_msg(i))
+        _spin_until(executor, lambda: rec.message_count >= 11, 10, "11 messages recorded")
+    finally:
+        executor.shutdown()
+        rec.destroy_node()
+        node.destroy_node()
+    s = log_summary(rec.path)
+    assert {t: i.message_count for t, i in s.topics.items()} == {reliable: 10, latched_topic: 1}
+    offered = {t: yaml.safe_load(i.channel_metadata["offered_qos_profiles"]) for t, i in s.topics.items()}
+    assert [(q["reliability"], q["durability"]) for q in offered[latched_topic]] == \
+        [("reliable", "transient_local")]
+    assert [q["reliability"] for q in offered[reliable]] == ["best_effort"]
+
+
 # ---------------------------------------------------------------------------
 # end to end: recorder and replay as processes
 # ---------------------------------------------------------------------------
@@ -392,3 +440,160 @@ def test_default_log_path(tmp_path):
     open(first, "w").close()
     assert default_log_path(str(tmp_path), "clic_vacc", now) == \
         str(tmp_path / "clic_vacc_20310203_040506_1.mcap")
+
+
+# ---------------------------------------------------------------------------
+# publishers that appear after the recorder started
+# ---------------------------------------------------------------------------
+
+LATE_CMD = "/late/corrector/setpoint"   # the machine subscribes before anyone publishes
+LATE_STATE = "/late/machine/state"      # latched, published by the machine
+LATE_PROGRESS = "/late/progress"        # nobody but the recorder subscribes
+N_LATE = 100                            # commands, published at 200 Hz
+LATE_WINDOW_S = 0.5                     # discovery race of two participants (generous)
+
+
+# The corrector, a process of its own (discovery between processes, as in a
+# real run): waits for the machine's latched state, publishes N_LATE commands
+# at 200 Hz at once, then opens a topic nobody else listens to, waits for the
+# recorder to match it, prints how long that took and publishes 20 messages.
+_LATE_CORRECTOR = textwrap.dedent("""\
+    import sys, time
+    import rclpy
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from std_msgs.msg import Float64MultiArray, String
+    cmd_topic, state_topic, progress_topic, n = sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4])
+    command_qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.VOLATILE)
+    latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    rclpy.init()
+    node = rclpy.create_node("corrector")
+    state = []
+    node.create_subscription(String, state_topic, state.append, latched)
+    cmd = node.create_publisher(Float64MultiArray, cmd_topic, command_qos)
+    deadline = time.monotonic() + 30
+    while not state:
+        if time.monotonic() > deadline:
+            sys.exit("no machine state")
+        rclpy.spin_once(node, timeout_sec=0.01)
+    print(f"t0 {time.time():.6f}", flush=True)
+    for i in range(n):
+        cmd.publish(Float64MultiArray(data=[float(i), time.time()]))
+        time.sleep(0.005)
+    progress = node.create_publisher(String, progress_topic, command_qos)
+    t0 = time.monotonic()
+    while progress.get_subscription_count() < 1:
+        if time.monotonic() - t0 > 10:
+            sys.exit("the recorder never matched " + progress_topic)
+        time.sleep(0.001)
+    print(f"window_ms {(time.monotonic() - t0) * 1e3:.1f}", flush=True)
+    for i in range(20):
+        progress.publish(String(data=str(i)))
+        time.sleep(0.005)
+    time.sleep(0.5)  # reliable delivery before the writers go away
+    node.destroy_node()
+    rclpy.shutdown()
+""")
+
+
+def _late_publisher_run(tmp_path, env, embedded: bool):
+    """The situation of issue 8 item 5 (setpoints missed at the start of a
+    run): a "machine" subscribes to a command topic and publishes a latched
+    state; the recorder is running (in the machine's process, as in linac_sim
+    with log_dir, or as the installed executable); then the corrector process
+    (_LATE_CORRECTOR) joins.  Returns (commands recorded, progress messages
+    recorded, ms from creating the progress publisher to the recorder
+    matching it, commands the machine received, seconds from the first
+    command sent to the first one recorded, recorder output)."""
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from rclpy.serialization import deserialize_message
+    from std_msgs.msg import Float64MultiArray, String
+
+    from clic_vacc_nodes.recorder import McapRecorder
+    from test_linac_sim_node import Listener
+
+    command_qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.VOLATILE)
+    latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    log = tmp_path / "late.mcap"
+    machine = Listener(int(env["ROS_DOMAIN_ID"]), "machine")
+    proc = embedded_rec = None
+    out = ""
+    try:
+        machine.subscribe(LATE_CMD, Float64MultiArray, command_qos, keep=10 * N_LATE)
+        machine.publisher(LATE_STATE, String, latched).publish(String(data="ready"))
+        exclude = ["/rosout", "/parameter_events"]
+        if embedded:  # same process and context (one DDS participant), default settings
+            embedded_rec = McapRecorder(str(log), all_topics=True, exclude=exclude,
+                                        context=machine.context)
+            machine.executor.add_node(embedded_rec)
+        else:
+            proc = subprocess.Popen([str(ros_helpers.ros2_run_path("recorder")), "-o", str(log),
+                                     "--all", "--exclude", *exclude],
+                                    env=env, cwd=tmp_path, stdout=subprocess.PIPE,
+                                    stderr=subprocess.STDOUT, text=True)
+        # the recorder runs its discovery: it has subscribed to the machine's state
+        _wait(lambda: machine.node.count_subscribers(LATE_STATE) >= 1, 30, "the recorder")
+        corrector = subprocess.run(
+            [sys.executable, "-c", _LATE_CORRECTOR, LATE_CMD, LATE_STATE, LATE_PROGRESS, str(N_LATE)],
+            env=env, cwd=tmp_path, capture_output=True, text=True, timeout=60)
+        assert corrector.returncode == 0, corrector.stderr
+        window_ms = float(corrector.stdout.split("window_ms")[1].split()[0])
+        t0 = float(corrector.stdout.split("t0")[1].split()[0])
+        heard = [int(m.data[0]) for m in machine.snapshot(LATE_CMD)]
+    finally:
+        if proc is not None:
+            out = _finish(proc, signal.SIGINT)
+            assert proc.returncode == 0, out
+        if embedded_rec is not None:
+            machine.executor.remove_node(embedded_rec)
+            embedded_rec.destroy_node()
+        machine.close()
+    recorded = {LATE_CMD: [], LATE_PROGRESS: []}
+    for m in read_log(log, topics=list(recorded)):
+        recorded[m.topic].append(m.data)
+    commands = [deserialize_message(d, Float64MultiArray).data for d in recorded[LATE_CMD]]
+    progress = [int(deserialize_message(d, String).data) for d in recorded[LATE_PROGRESS]]
+    late_s = commands[0][1] - t0 if commands else math.inf
+    return [int(c[0]) for c in commands], progress, window_ms, heard, late_s, out
+
+
+def test_embedded_recorder_records_a_late_publisher_from_its_first_message(tmp_path, isolated_ros_env):
+    """Recorder in the machine's process (linac_sim with log_dir): it
+    subscribed to the command topic as soon as the machine did, so the
+    corrector matches both in the same discovery exchange and the log has
+    every command the machine received.  Without the early subscription
+    this failed: 19-20 of the 100 missing with the former 0.5 s polling, up to
+    12 with 0.1 s polling alone."""
+    commands, progress, window_ms, heard, _, _ = _late_publisher_run(
+        tmp_path, isolated_ros_env, embedded=True)
+    assert len(heard) >= N_LATE // 2, heard  # the scenario itself worked
+    assert commands == heard, (
+        f"{len(heard) - len(commands)} of the {len(heard)} commands the machine received are "
+        f"missing; first recorded: {commands[:1]}, first received {heard[:1]}")
+    print(f"embedded recorder: all {len(commands)} commands; a topic without other subscribers "
+          f"matched {window_ms:.0f} ms after its publisher was created")
+    assert window_ms <= LATE_WINDOW_S * 1e3 and progress == list(range(20))
+
+
+def test_recorder_process_late_publisher_window(tmp_path, isolated_ros_env):
+    """Recorder as its own process: its DDS participant discovers the new
+    corrector independently of the machine's, so the first commands can go out
+    before the corrector has matched the recorder (volatile data sent before a
+    reader matches never reaches it).  That window is the discovery race
+    only: the log has every command from the first one recorded on, and that
+    one was sent at most LATE_WINDOW_S after the first command (measured: 0 in
+    11 of 12 runs, 0.24 s once; with the former 0.5 s polling and no early
+    subscription 0-0.39 s or all commands lost).  A topic nobody else
+    subscribes to is matched within LATE_WINDOW_S of its publisher's creation
+    (measured 11-100 ms, formerly 290-410 ms) and fully recorded from then on."""
+    commands, progress, window_ms, heard, late_s, out = _late_publisher_run(
+        tmp_path, isolated_ros_env, embedded=False)
+    assert commands and commands == list(range(commands[0], N_LATE)), out
+    print(f"recorder process: first command recorded {commands[0]} of {N_LATE}, sent {late_s:.3f} s "
+          f"after the first; a topic without other subscribers matched {window_ms:.0f} ms after "
+          f"its publisher")
+    assert late_s <= LATE_WINDOW_S, out
+    assert window_ms <= LATE_WINDOW_S * 1e3 and progress == list(range(20)), out
