@@ -215,6 +215,13 @@ def _copy(src: str, dst: str, out, chunk_size: int) -> RecoveryReport:
     copier: Optional[_Copier] = None
     before_chunks: list = []  # records before the first chunk, whose compression we copy
     data_end = False
+
+    def start() -> _Copier:
+        copier = _Copier(out, header, result.compression or "", chunk_size)
+        for r in before_chunks:
+            copier.copy(r)
+        return copier
+
     try:
         for record in records:
             if data_end:
@@ -228,19 +235,13 @@ def _copy(src: str, dst: str, out, chunk_size: int) -> RecoveryReport:
             elif copier is None and not result.chunks:
                 before_chunks.append(record)
             else:
-                if copier is None:
-                    copier = _Copier(out, header, result.compression or "", chunk_size)
-                    for r in before_chunks:
-                        copier.copy(r)
+                copier = copier or start()
                 copier.copy(record)
     finally:
         records.close()
     if header is None:
         raise ValueError(f"{src} has no readable MCAP header: nothing to recover")
-    if copier is None:  # no chunk at all
-        copier = _Copier(out, header, result.compression or "", chunk_size)
-        for r in before_chunks:
-            copier.copy(r)
+    copier = copier or start()  # (a file without chunks)
     copier.finish(os.path.basename(dst))
     return RecoveryReport(
         input_path=src, output_path=dst, input_bytes=os.path.getsize(src),

@@ -24,7 +24,8 @@ import ros_helpers
 from clic_vacc import cli
 from clic_vacc.mcap_log import log_summary, read_log, read_rosbag2_metadata
 from clic_vacc.mcap_recover import recover_log
-from test_mcap_log import TOPICS, assert_msg_equal, write_sample_log
+from test_mcap_log import assert_msg_equal, write_sample_log
+from test_recorder_replay import _wait
 
 # SIGKILL loses the chunk being built: at most the flush interval (0.5 s)
 # plus the recorder's flush timer (0.1 s).  The bound asserted is generous
@@ -182,12 +183,8 @@ def test_recover_command_line_errors(tmp_path, capsys):
 # real processes killed with SIGKILL
 # ---------------------------------------------------------------------------
 
-def _wait(pred, timeout, what, step=0.1):
-    deadline = time.monotonic() + timeout
-    while not pred():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
-        time.sleep(step)
+def _poll():
+    time.sleep(0.1)  # between reads of a log being written
 
 
 def _count(path, topic=None) -> int:
@@ -240,7 +237,7 @@ def test_sigkill_recorder_then_recover(tmp_path, isolated_ros_env):
                                 "--topics", "/clic/bpm", "/clic/layout"],
                                env=isolated_ros_env, cwd=tmp_path, stdout=subprocess.DEVNULL,
                                stderr=subprocess.DEVNULL)
-        _wait(lambda: stream.get_subscription_count() > 0, 30, "the recorder to subscribe", 0.01)
+        _wait(lambda: stream.get_subscription_count() > 0, 30, "the recorder to subscribe")
         i = 0
 
         def publish_for(seconds):
@@ -281,9 +278,9 @@ def test_sigkill_linac_sim_with_log_dir_then_recover(tmp_path, isolated_ros_env)
     sim = subprocess.Popen(cmd, env=isolated_ros_env, cwd=tmp_path, stdout=subprocess.DEVNULL,
                            stderr=subprocess.DEVNULL)
     try:
-        _wait(lambda: list(log_dir.glob("*.mcap")), 60, "linac_sim to open its log")
+        _wait(lambda: list(log_dir.glob("*.mcap")), 60, "linac_sim to open its log", step=_poll)
         log = next(log_dir.glob("*.mcap"))
-        _wait(lambda: _count(log, "/clic/bpm/y") >= 25, 60, "BPM pulses in the log")
+        _wait(lambda: _count(log, "/clic/bpm/y") >= 25, 60, "BPM pulses in the log", step=_poll)
         n_cut, lost = _kill_and_measure(sim, log, 0.7)
     finally:
         if sim.poll() is None:
