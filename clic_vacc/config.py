@@ -1,5 +1,7 @@
 """Machine configuration: one YAML file per machine, every parameter with its
-unit and provenance (seed / derived / chosen).
+unit and provenance (seed / derived / chosen / calibrated: chosen so that
+the machine meets a fact the seed states about its machine, never a result
+it is meant to reproduce; clic_vacc/seed_facts.py).
 
 The file format is::
 
@@ -25,7 +27,7 @@ from typing import Any, Mapping
 import yaml
 
 MACHINE_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "machines")
-STATUSES = ("seed", "derived", "chosen")
+STATUSES = ("seed", "derived", "chosen", "calibrated")
 
 
 class ConfigError(ValueError):
@@ -63,6 +65,7 @@ class MachineConfig:
     quadrupole_length: float = _param("m", "positive")
     phase_advance: float = _param("deg", "positive")
     first_half_cell_girders: int = _param("1", "int>=1")
+    half_cell_energy_exponent: float = _param("1", "nonneg")
     bpm_every_girders: int = _param("1", "int>=1")
     match_transitions: bool = _param("1", "bool")
     # bunch
@@ -87,7 +90,6 @@ class MachineConfig:
     wake_kicks: int = _param("1", "int>=1")
     beam_loading_compensation: bool = _param("1", "bool")
     linear_cache: bool = _param("1", "bool")
-    linear_guard: float = _param("m", "positive")
 
     def replace(self, **changes: Any) -> "MachineConfig":
         """A copy with some parameters changed, validated like a file."""
@@ -166,8 +168,6 @@ def _check_consistency(c: MachineConfig) -> None:
         raise ConfigError("rf_phase: must be within (-90, 90) deg to accelerate")
     if c.n_slices % 2 == 0:
         raise ConfigError("n_slices: use an odd number so one slice sits on the bunch centre")
-    if c.linear_guard >= c.iris_radius:
-        raise ConfigError("linear_guard: must be smaller than iris_radius")
 
 
 def resolve_machine_file(name_or_path: str) -> str:

@@ -447,7 +447,18 @@ def run_correction(iface: MachineInterface, settings: CorrectionSettings,
 
     `stop()` is polled between steps: when it returns True the run ends
     after the current step with every applied setpoint known.
+
+    The window solves (small SVDs) run on one BLAS thread: faster for these
+    sizes, and the result is then the same bits in any process, whatever its
+    BLAS thread count (a study worker and the main process agree).
     """
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=1, user_api="blas"):
+        return _run_correction(iface, settings, progress, stop)
+
+
+def _run_correction(iface, settings, progress, stop) -> CorrectionResult:
     lay = iface.layout
     kx, ky = (np.asarray(v, dtype=float).copy() for v in iface.correctors())
     meas = _Measurement(iface, settings)

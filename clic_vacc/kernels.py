@@ -112,6 +112,10 @@ class BpmOut(NamedTuple):
     transmission: np.ndarray  # surviving charge fraction
     emittance_x: np.ndarray  # normalized projected emittance [m rad] (if requested)
     emittance_y: np.ndarray
+    # largest |offset| of any surviving macroparticle from a structure's axis, either
+    # plane [m], over the structures before BPM j (since BPM j-1); entry n_bpms: after
+    # the last BPM. It bounds how close the bunch came to the iris (linear_model.py).
+    max_offset: np.ndarray
 
 
 class TrackOptions(NamedTuple):
@@ -123,7 +127,7 @@ class TrackOptions(NamedTuple):
 
 
 def empty_bpm_out(n_bpms: int) -> BpmOut:
-    return BpmOut(*(np.zeros(n_bpms) for _ in range(5)))
+    return BpmOut(*(np.zeros(n_bpms) for _ in range(5)), np.zeros(n_bpms + 1))
 
 
 @njit(cache=True, nogil=True)
@@ -189,6 +193,7 @@ def track(lat, err, lon, kicks, b, out, opt, quad_energy_snap):
     ky = np.zeros(n_slices)
     kx = np.zeros(n_slices)
     lost = 0
+    seg_max = 0.0
     n_actions = atype.size
     for e in range(opt.start, n_actions + 1):
         if e < n_actions:
@@ -226,6 +231,7 @@ def track(lat, err, lon, kicks, b, out, opt, quad_energy_snap):
                         weight[m] = 0.0
                         lost += 1
                     else:
+                        seg_max = max(seg_max, abs(ox), abs(oy))
                         i = mslice[m]
                         sx[i] += weight[m] * ox
                         sy[i] += weight[m] * oy
@@ -281,6 +287,8 @@ def track(lat, err, lon, kicks, b, out, opt, quad_energy_snap):
                     sigy[m, 1] *= r
                     sigy[m, 2] *= r * r
         elif t == BPM:
+            out.max_offset[k] = seg_max
+            seg_max = 0.0
             out.transmission[k] = wsum
             if wsum > 0.0:
                 out.x[k] = mx / wsum - err.bpm_dx[k]
@@ -291,12 +299,13 @@ def track(lat, err, lon, kicks, b, out, opt, quad_energy_snap):
             if opt.want_emittance:
                 out.emittance_x[k] = projected_emittance(weight, energy, x, xp, sigx)
                 out.emittance_y[k] = projected_emittance(weight, energy, y, yp, sigy)
+    out.max_offset[out.x.size] = seg_max  # structures after the last BPM (0 for a partial track)
     return lost
 
 
 @njit(cache=True, nogil=True)
 def corrector_responses(lat, lon, quad_action, quad_energy_design, macro_weight, quad_energy_snap,
-                        resp_x, resp_y, final_x, final_y):
+                        resp_x, resp_y, final_x, final_y, resp_max):
     """Exact linear response of BPM centroids and final macroparticle centroids
     to a unit (1 rad at design energy) kick of every corrector, both planes.
 
@@ -304,7 +313,8 @@ def corrector_responses(lat, lon, quad_action, quad_energy_design, macro_weight,
     corrector to the end, with the macroparticle energies the full bunch had
     there (quad_energy_snap is taken just after the quadrupole, where the
     energy is the same as at its kick). resp_x/y[b, q] [m/rad];
-    final_x/y[q, m, 0:2] (u, u') per rad.
+    final_x/y[q, m, 0:2] (u, u') per rad; resp_max[q]: the largest offset of
+    any macroparticle at any structure per rad of corrector q, either plane.
     """
     n_quads = quad_action.size
     n_macro = lon.mslice.size
@@ -314,7 +324,7 @@ def corrector_responses(lat, lon, quad_action, quad_energy_design, macro_weight,
     zb = np.zeros(n_bpms)
     err = Errors(zq, zq, zs, zs, zb, zb)
     dummy_sig = np.zeros((n_macro, 3))
-    out = BpmOut(np.zeros(n_bpms), np.zeros(n_bpms), np.zeros(n_bpms), zb, zb)
+    out = BpmOut(np.zeros(n_bpms), np.zeros(n_bpms), np.zeros(n_bpms), zb, zb, np.zeros(n_bpms + 1))
     snap = np.zeros((1, 1))
     cx = np.zeros(n_quads)
     cy = np.zeros(n_quads)
@@ -328,13 +338,46 @@ def corrector_responses(lat, lon, quad_action, quad_energy_design, macro_weight,
         for j in range(n_bpms):
             out.x[j] = 0.0
             out.y[j] = 0.0
+        out.max_offset[:] = 0.0
         # no aperture: the response is the derivative; losses are not linear
         track(lat, err, lon, Kicks(cx, cy), b, out, TrackOptions(quad_action[q], 1e300, False, False, False), snap)
         for j in range(n_bpms):
             resp_x[j, q] = out.x[j]
             resp_y[j, q] = out.y[j]
+        resp_max[q] = np.max(out.max_offset)
         for m in range(n_macro):
             final_x[q, m, 0] = b.x[m]
             final_x[q, m, 1] = b.xp[m]
             final_y[q, m, 0] = b.y[m]
             final_y[q, m, 1] = b.yp[m]
+
+
+@njit(cache=True, nogil=True)
+def affine(base, resp, kicks, n, out):
+    """out[i] = base[i] + sum_q resp[i, q] kicks[q] for i < n: a linear-model reading.
+
+    Here rather than numpy's BLAS: single-threaded and in a fixed order, so a
+    pulse gives the same bits whatever the BLAS thread count of the process
+    (a study worker and the main process must agree), and a busy second core
+    cannot slow it down (BLAS threads spin-wait)."""
+    nq = kicks.size
+    for i in range(n):
+        acc = base[i]
+        for q in range(nq):
+            acc += resp[i, q] * kicks[q]
+        out[i] = acc
+
+
+@njit(cache=True, nogil=True)
+def affine_final(base, resp, kicks, out):
+    """out[m, c] = base[m, c] + sum_q kicks[q] resp[q, m, c]: final macroparticle coordinates."""
+    n_macro = base.shape[0]
+    for m in range(n_macro):
+        for c in range(2):
+            out[m, c] = base[m, c]
+    for q in range(kicks.size):
+        k = kicks[q]
+        if k != 0.0:
+            for m in range(n_macro):
+                for c in range(2):
+                    out[m, c] += k * resp[q, m, c]

@@ -5,7 +5,8 @@ The line is a sequence of half-cells. A half-cell is one quadrupole slot
 by n girders; each girder holds `structures_per_girder` accelerating
 structures with interconnect drifts around them, and a BPM sits at the
 downstream end of every `bpm_every_girders`-th girder. n starts at
-`first_half_cell_girders` and grows as round(n0 sqrt(E/E0)) in whole girders.
+`first_half_cell_girders` and grows as round(n0 (E/E0)^alpha) in whole girders
+(alpha = `half_cell_energy_exponent`; 1/2 gives beta ~ sqrt(E)).
 Quadrupoles are set for `phase_advance` per cell at their design energy;
 where n grows, six quadrupoles around the step are re-matched (thin-lens,
 damped least squares, scipy) so the periodic Twiss of the old sector is
@@ -238,7 +239,8 @@ def build_lattice(cfg: MachineConfig, bunch: SlicedBunch | None = None) -> Latti
     chain = F_CHAIN
     done = False
     while not done:
-        n = max(n_prev, int(round(cfg.first_half_cell_girders * math.sqrt(energy / cfg.injection_energy))))
+        n = max(n_prev, int(round(cfg.first_half_cell_girders
+                                  * (energy / cfg.injection_energy) ** cfg.half_cell_energy_exponent)))
         n_prev = n
         # quadrupole slot
         etype += [DRIFT, QUADRUPOLE, DRIFT]

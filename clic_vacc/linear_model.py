@@ -6,8 +6,18 @@ do not depend on the transverse motion and the transverse motion is linear
 in offsets and kicks, so a pulse is base + R theta: the bunch tracked once
 with zero kicks (without aperture: the loss-free solution) and every
 corrector's unit kick tracked as a difference bunch from the corrector on
-(`kernels.corrector_responses`). Beam loss is not linear; the machine
-tracks pulses that could lose beam instead (its linear guard).
+(`kernels.corrector_responses`). Beam loss is not linear, so a pulse is
+taken from the model only where it provably loses nothing:
+
+    max offset from a structure axis <= M_ref + sum_q A_q max(|dtheta_x,q|, |dtheta_y,q|)
+
+M_ref is the largest offset of any macroparticle from any structure's axis
+(up to the BPMs read) in a loss-free reference state (the model's own base,
+or the last tracked pulse that lost nothing), A_q the largest offset per rad
+of corrector q over the whole line (from the response tracking), dtheta the
+kick difference from the reference. Below the iris radius nothing can be
+lost, so the pulse equals tracking; otherwise the machine tracks it. This is
+exact (linearity), not a heuristic threshold.
 
 `ConditionCache` keeps, per condition, the kernel inputs, the final beam
 matrices and the linear model, under one rule: the least recently used
@@ -44,6 +54,31 @@ class LinearModel:
     final_sigy: np.ndarray
     final_energy: np.ndarray
     weight: np.ndarray
+    resp_max: np.ndarray  # (n_quad,) largest structure offset per rad, either plane [m/rad]
+    base_reach: "Reach"  # the zero-kick base as a loss-free reference
+
+
+@dataclass
+class Reach:
+    """A loss-free reference state: kicks [rad] and the running maximum of the
+    largest offset from any structure axis [m] up to each BPM (index n_bpms:
+    the whole line; inf beyond what was tracked)."""
+
+    kicks_x: np.ndarray
+    kicks_y: np.ndarray
+    cum_max: np.ndarray
+
+    @classmethod
+    def from_track(cls, kicks_x, kicks_y, max_offset: np.ndarray, upto_bpm: int | None) -> "Reach":
+        cum = np.maximum.accumulate(max_offset)
+        if upto_bpm is not None:
+            cum[upto_bpm + 1:] = np.inf
+        return cls(np.array(kicks_x, dtype=float), np.array(kicks_y, dtype=float), cum)
+
+    def bound(self, kicks_x, kicks_y, resp_max: np.ndarray, upto: int) -> float:
+        """Upper bound of the largest structure offset up to segment `upto` with these kicks."""
+        d = np.maximum(np.abs(kicks_x - self.kicks_x), np.abs(kicks_y - self.kicks_y))
+        return float(self.cum_max[upto] + np.sum(resp_max * d))  # numpy pairwise sum: the same bits everywhere
 
 
 def build_linear_model(tracker: Tracker, lon: kernels.Longitudinal, e0: np.ndarray,
@@ -54,11 +89,13 @@ def build_linear_model(tracker: Tracker, lon: kernels.Longitudinal, e0: np.ndarr
     nb, nq, n = lat.n_bpms, lat.n_quads, tracker.n_macro
     rx, ry = np.zeros((nb, nq)), np.zeros((nb, nq))
     fx, fy = np.zeros((nq, n, 2)), np.zeros((nq, n, 2))
-    cl = lat.compiled()
+    rmax = np.zeros(nq)
+    cl = lat.compiled(tracker.cfg.wake_kicks)
     kernels.corrector_responses(cl.arrays, lon, cl.quad_action, lat.quad_energy, tracker.mweight, snap,
-                                rx, ry, fx, fy)
+                                rx, ry, fx, fy, rmax)
     return LinearModel(out.x, out.y, rx, ry, np.stack([fin.x, fin.xp], 1), np.stack([fin.y, fin.yp], 1),
-                       fx, fy, fin.sigx, fin.sigy, fin.energy, fin.weight)
+                       fx, fy, fin.sigx, fin.sigy, fin.energy, fin.weight, rmax,
+                       Reach.from_track(zero, zero, out.max_offset, None))
 
 
 @dataclass
@@ -67,6 +104,7 @@ class _Entry:
     e0: np.ndarray
     final_sigma: tuple | None = None
     linear: LinearModel | None = None
+    reach: "Reach | None" = None  # the last tracked pulse that lost nothing
     building: bool = False
     done: threading.Event = field(default_factory=threading.Event)
 
@@ -127,6 +165,19 @@ class ConditionCache:
             _, fin, _ = self.tracker.track(e.lon, e.e0, zero, zero, self.mis, aperture=1e300)
             e.final_sigma = (fin.sigx, fin.sigy)
         return e.final_sigma
+
+    def loss_free_bound(self, c: Condition, kicks_x, kicks_y, upto: int) -> float:
+        """The smallest upper bound, over the loss-free references of c, of the largest
+        structure offset up to segment `upto` (inf without a linear model)."""
+        e = self._entry(c)
+        if e.linear is None:
+            return np.inf
+        refs = [e.linear.base_reach] + ([e.reach] if e.reach is not None else [])
+        return min(r.bound(kicks_x, kicks_y, e.linear.resp_max, upto) for r in refs)
+
+    def remember(self, c: Condition, reach: "Reach") -> None:
+        """A tracked pulse of c that lost nothing: a reference for the bound."""
+        self._entry(c).reach = reach
 
     def linear(self, c: Condition, wait: bool = True) -> LinearModel | None:
         """The linear model of c; with wait=False (background mode) None until it is built."""

@@ -12,9 +12,9 @@ transmission, final emittance, optionally the emittance along s).
   optics.py        the design optics and model responses
 Speed: for a fixed longitudinal condition the transverse motion is exactly
 linear in the kicks, so pulses are base + R theta (linear_model.py); a
-pulse whose centroids exceed `linear_guard` is tracked in full instead, so
-beam loss (not linear) is never hidden. test/test_machine.py checks linear
-pulses against tracking.
+pulse that could lose beam (not linear), by an exact bound on how close the
+bunch comes to the iris, is tracked in full instead, so a loss is never
+hidden. test/test_machine.py checks linear pulses against tracking.
 """
 from __future__ import annotations
 
@@ -30,7 +30,7 @@ from .beam import SlicedBunch, correlated_energy_spread, make_bunch
 from .config import MachineConfig, load_machine_config
 from .errors import Misalignment
 from .lattice import Lattice, beam_loss_per_metre, build_lattice, rf_gain_per_metre
-from .linear_model import ConditionCache
+from .linear_model import ConditionCache, Reach
 from .optics import DesignOptics, design_optics, design_response  # noqa: F401 (re-exported)
 from .settings import (ENERGY_OFFSET_MODES, Condition, Limits, SettingError, check_energy_offset,  # noqa: F401
                        check_kicks, check_population, check_quad_scaling)
@@ -72,9 +72,12 @@ def design(cfg: MachineConfig) -> tuple[SlicedBunch, Lattice]:
 
     Cached: every machine of a study shares its configuration's lattice (it
     is never modified; only its compiled form is added lazily)."""
+    from threadpoolctl import threadpool_limits
+
     bunch = make_bunch(cfg.bunch_length, cfg.cut_tail, cfg.cut_head, cfg.n_slices, cfg.n_energies,
                        cfg.energy_spread)
-    return bunch, build_lattice(cfg, bunch)
+    with threadpool_limits(limits=1, user_api="blas"):  # reproducible bits in every process
+        return bunch, build_lattice(cfg, bunch)
 
 
 class Machine:
@@ -123,6 +126,7 @@ class Machine:
         self._revision = 0
         self._pulse_id = 0
         self._design: DesignOptics | None = None
+        self._mean_loss_per_particle: float | None = None
 
     # ------------------------------------------------------------------ layout
     @property
@@ -183,7 +187,10 @@ class Machine:
             return 1.0
         b, cfg = self.bunch, self.cfg
         w = b.slice_weight
-        loss = float(w @ beam_loss_per_metre(cfg, b, population)) if longitudinal_wake else 0.0
+        # the loss is linear in the population: one slice-pair average per machine
+        if self._mean_loss_per_particle is None:
+            self._mean_loss_per_particle = float(w @ beam_loss_per_metre(cfg, b, 1.0))
+        loss = self._mean_loss_per_particle * float(population) if longitudinal_wake else 0.0
         return (self.lattice.design_gain / cfg.structure_length + loss) / float(w @ rf_gain_per_metre(cfg, b))
 
     def set_bunch_population(self, population: float) -> int:
@@ -257,16 +264,17 @@ class Machine:
         if lm is None:
             tracked = True  # no linear model (yet): track this pulse
         else:
-            bx = lm.base_x[:n_read] + lm.resp_x[:n_read] @ self._kx
-            by = lm.base_y[:n_read] + lm.resp_y[:n_read] @ self._ky
-            # the linear model is exact while nothing is lost; large centroids hint at
-            # losses (not linear), so such pulses are tracked instead
-            if np.all(np.isfinite(bx)) and np.all(np.isfinite(by)) and \
-                    max(np.max(np.abs(bx + m.bpm_dx[:n_read])), np.max(np.abs(by + m.bpm_dy[:n_read]))) \
-                    < self.cfg.linear_guard:
+            bx, by = np.empty(n_read), np.empty(n_read)
+            kernels.affine(lm.base_x, lm.resp_x, self._kx, n_read, bx)
+            kernels.affine(lm.base_y, lm.resp_y, self._ky, n_read, by)
+            # exact while nothing is lost: take it from the model only where the bound
+            # proves the bunch stays inside the iris (linear_model.py), else track
+            upto = nb if upto_bpm is None else n_read - 1
+            if self.conditions.loss_free_bound(c, self._kx, self._ky, upto) < self.cfg.iris_radius:
                 if upto_bpm is None:
-                    ux = lm.final_base_x + np.tensordot(self._kx, lm.final_resp_x, axes=(0, 0))
-                    uy = lm.final_base_y + np.tensordot(self._ky, lm.final_resp_y, axes=(0, 0))
+                    ux, uy = np.empty_like(lm.final_base_x), np.empty_like(lm.final_base_y)
+                    kernels.affine_final(lm.final_base_x, lm.final_resp_x, self._kx, ux)
+                    kernels.affine_final(lm.final_base_y, lm.final_resp_y, self._ky, uy)
                     ex, ey = self._final_emittance(lm.weight, lm.final_energy, ux, uy,
                                                    lm.final_sigx, lm.final_sigy)
                 else:
@@ -282,6 +290,8 @@ class Machine:
             # kicks or losses): track them only for profiles, else take the cached ones
             out, fin, _ = self._track(c, self._kx, self._ky, want_profile=profile,
                                       upto_bpm=upto_bpm, track_sigma=profile)
+            if np.all(fin.weight > 0.0):  # lost nothing: a reference for later linear pulses
+                self.conditions.remember(c, Reach.from_track(self._kx, self._ky, out.max_offset, upto_bpm))
             bx, by, trans = out.x[:n_read], out.y[:n_read], out.transmission[:n_read]
             if upto_bpm is None:
                 ux = np.stack([fin.x, fin.xp], 1)

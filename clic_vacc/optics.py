@@ -109,5 +109,6 @@ def design_response(lat: Lattice, cfg: MachineConfig, energy_offset: float = 0.0
     rx, ry = np.zeros((nb, nq)), np.zeros((nb, nq))
     fx, fy = np.zeros((nq, 1, 2)), np.zeros((nq, 1, 2))
     cl = lat.compiled()
-    kernels.corrector_responses(cl.arrays, lon, cl.quad_action, lat.quad_energy, np.ones(1), snap, rx, ry, fx, fy)
+    kernels.corrector_responses(cl.arrays, lon, cl.quad_action, lat.quad_energy, np.ones(1), snap, rx, ry, fx, fy,
+                                np.zeros(nq))
     return rx, ry

@@ -28,6 +28,11 @@ class Tracker:
         self.bunch = bunch
         self.mslice = bunch.macro_slice().astype(np.int64)
         self.mweight = bunch.macro_weight()
+        # wakes are linear in the bunch population: the slice-pair averages once, per particle
+        self._loss_unit = beam_loss_per_metre(cfg, bunch, 1.0)
+        # per unit charge fraction, so the kernel can sum weight-scaled offsets
+        self._wake_unit = transverse_wake_matrix(bunch, 1.0, cfg.iris_radius, cfg.cell_gap,
+                                                 cfg.cell_period) / bunch.slice_weight[None, :]
 
     @property
     def n_macro(self) -> int:
@@ -37,7 +42,7 @@ class Tracker:
         """Kernel inputs fixed by the condition and the initial macroparticle energies [eV]."""
         cfg, lat, b = self.cfg, self.lattice, self.bunch
         rf = rf_gain_per_metre(cfg, b)
-        loss = beam_loss_per_metre(cfg, b, c.population) if c.longitudinal_wake else np.zeros(b.n_slices)
+        loss = self._loss_unit * c.population if c.longitudinal_wake else np.zeros(b.n_slices)
         factor = np.full(lat.n_structures, c.rf_scale)
         e0 = cfg.injection_energy * (1.0 + b.macro_energy_offset())
         d = c.energy_offset
@@ -50,9 +55,7 @@ class Tracker:
             w = b.slice_weight
             factor[:] = (1.0 + d) * c.rf_scale - d * float(w @ loss) / float(w @ rf)
         if cfg.transverse_wake and c.transverse_wake:
-            # per unit charge fraction, so the kernel can sum weight-scaled offsets
-            wake = transverse_wake_matrix(b, c.population, cfg.iris_radius, cfg.cell_gap,
-                                          cfg.cell_period) / b.slice_weight[None, :]
+            wake = self._wake_unit * c.population
         else:
             wake = np.zeros((b.n_slices, b.n_slices))
         lon = kernels.Longitudinal(chain_strengths(lat, c.scale_f, c.scale_d), factor, rf, loss, wake,

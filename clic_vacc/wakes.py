@@ -134,7 +134,11 @@ def slice_pair_average(edges: np.ndarray, sigma_z: float, f2, sub: int = SUB_SLI
     P = np.zeros((n, n * sub))
     P[idx // sub, idx] = w
     q = P.sum(axis=1)
-    return (P @ sub_avg @ P.T) / np.outer(q, q)
+    from threadpoolctl import threadpool_limits
+
+    # one BLAS thread: the same bits in every process, whatever its thread count
+    with threadpool_limits(limits=1, user_api="blas"):
+        return (P @ sub_avg @ P.T) / np.outer(q, q)
 
 
 def transverse_wake_matrix(bunch, population: float, a: float, g: float, L: float) -> np.ndarray:

@@ -15,14 +15,19 @@ dw_corrector:
     overlap: 9                      # correctors shared by successive windows (seed: 9)
     weight_abs: 1.0                 # weight of the trajectory term |u0 + R0 theta|^2
     weight_diff: 100.0              # weight of each difference term (seed: ~100)
-    weight_wake: 100.0              # MW+DF: weight of the wakefield term
-    weight_disp: 100.0              # MW+DF: weight of the dispersion term
-    delta: 0.01                     # test-beam relative energy offset / chain detuning [1]
+    weight_wake: 100.0              # MW+DF: weight of the charge term; DF+WF: of the opposite-detuning term
+    weight_disp: 100.0              # MW+DF: weight of the energy term; DF+WF: of the same-sign detuning term
+    delta: 0.01                     # test-beam relative momentum offset (DFS, MW+DF, DW) [1]
+    energy_test: "constant"         # how a p0 +- delta test beam is made: constant (offset delta all along), injection, or quads (both chains / (1 + delta))
+    detuning: 0.05                  # quadrupole-chain detuning of DFS-quad, WFS and DF+WF [1]
+    difference_weights: "fixed"     # fixed: weight_* as set; bpm: each difference term weighted (offset^2 + res^2) / (2 res^2)
+    bpm_offset_rms: 1.0e-05         # BPM offset rms the 'bpm' weights assume (survey tolerance) [m]
     charge_ratio: 0.1               # test-beam charge / nominal charge (seed: 0.1)
     dtheta: 5.0e-06                 # response-measurement kick [rad]
     pulses: 1                       # pulses averaged per reading
     svd_cut: 0.01                   # singular values below svd_cut * s_max are dropped (docs/model.md)
-    tikhonov: 0.0                   # ridge term relative to s_max^2
+    tikhonov: 0.0                   # ridge term relative to s_max^2 (with svd_cut 0: pure Tikhonov)
+    bounded: true                   # corrector limits as bounds of the least-squares problem (lsq_linear), not clipping
     gain: 1.0                       # fraction of the computed kick change applied, (0, 1]
     iterations: 1                   # iterations per window
     passes: 1                       # sweeps over the whole line

@@ -36,12 +36,12 @@ def test_linear_pulse_equals_tracking(short_cfg, condition):
         m.set_energy_offset(condition["delta"])
     if "scale" in condition:
         m.set_quad_scaling(*condition["scale"])
-    lin = m.pulse()
-    assert not lin.tracked, "this state should be within the linear guard"
+    m.pulse()  # the first pulse of a new state may be tracked: it becomes the loss-free reference
     m.set_corrector_kicks(y=m.corrector_kicks()[1] + 1e-7)  # new kicks reuse the same responses
     lin2 = m.pulse()
     trk2 = m.pulse(force_tracking=True)
-    assert not lin2.tracked and trk2.tracked
+    assert not lin2.tracked, "a small kick change from a loss-free state must come from the linear model"
+    assert trk2.tracked
     scale = np.max(np.abs(trk2.bpm_y))
     assert np.max(np.abs(lin2.bpm_y - trk2.bpm_y)) < 1e-9 * scale
     assert np.max(np.abs(lin2.bpm_x - trk2.bpm_x)) < 1e-9 * np.max(np.abs(trk2.bpm_x))
@@ -147,3 +147,26 @@ def test_export_round_trip(short_cfg, tmp_path, ext):
     assert sum(float(b["weight"]) for b in beam) == pytest.approx(1.0)
     s_end = np.array([float(r["s_end"]) for r in rows])
     assert s_end[-1] == pytest.approx(m.lattice.length)
+
+
+def test_linear_pulses_never_hide_a_loss(short_cfg):
+    """Random kick states, some close to or beyond beam loss: a pulse from the
+    linear model equals tracking exactly, and every lossy state is tracked."""
+    m = Machine(short_cfg.replace(corrector_limit=1e-2), seed=2)
+    corrected_state(m)  # a steered machine: loss-free
+    base = m.corrector_kicks()[1]
+    rng = np.random.default_rng(7)
+    kinds = {"linear": 0, "lossy": 0}
+    for amp in (1e-7, 1e-6, 1e-5, 3e-5, 1e-4, 3e-4):
+        for _ in range(4):
+            m.set_corrector_kicks(y=base + rng.normal(0.0, amp, m.n_correctors))
+            p = m.pulse()
+            t = m.pulse(force_tracking=True)
+            assert np.array_equal(p.valid, t.valid)
+            assert np.allclose(p.bpm_y[p.valid], t.bpm_y[t.valid], rtol=1e-9, atol=1e-15)
+            if np.min(t.truth.transmission) < 1.0 - 1e-9:
+                kinds["lossy"] += 1
+                assert p.tracked, "a pulse that loses charge must be tracked"
+            if not p.tracked:
+                kinds["linear"] += 1
+    assert kinds["linear"] > 0 and kinds["lossy"] > 0, kinds

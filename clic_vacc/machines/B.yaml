@@ -19,6 +19,7 @@ parameters:
   quadrupole_length: {value: 0.25, unit: m, status: chosen, why: "quadrupole slot between girders; modelled as drift-thin kick-drift"}
   phase_advance: {value: 90.0, unit: deg, status: chosen, why: "fixed phase advance per cell in both planes"}
   first_half_cell_girders: {value: 3, unit: "1", status: derived, why: "gives about 80 FODO cells in the first 800 m with spacing growing like sqrt(E)"}
+  half_cell_energy_exponent: {value: 0.5, unit: "1", status: chosen, why: "half-cell length grows like E^0.5 in whole girders, so beta ~ sqrt(E) at fixed phase advance"}
   bpm_every_girders: {value: 2, unit: "1", status: seed, why: "one BPM every two girders"}
   match_transitions: {value: true, unit: "1", status: chosen, why: "4-quadrupole matching where the half-cell grows by one girder, so an aligned machine keeps its emittance"}
   bunch_population: {value: 6.0e+9, unit: particles, status: seed, why: "machine A"}
@@ -40,4 +41,3 @@ parameters:
   wake_kicks: {value: 1, unit: "1", status: chosen, why: "transverse wake kicks (and energy-gain steps) per structure; convergence checked in docs/validation.md"}
   beam_loading_compensation: {value: true, unit: "1", status: chosen, why: "a bunch-population change rescales the RF amplitude so the mean energy along the linac stays the design one, as an operator does: the N/10 test beam is then at p0 (seed)"}
   linear_cache: {value: true, unit: "1", status: chosen, why: "pulses reuse exact linear responses for a fixed longitudinal condition"}
-  linear_guard: {value: 0.1e-3, unit: m, status: chosen, why: "pulses whose BPM centroids exceed this are tracked, not taken from the linear model; uncorrected machines start losing tail charge at 0.35-0.45 mm centroid, so 0.1 mm keeps a margin of about 4"}
