@@ -144,6 +144,51 @@ def cmd_export(args) -> int:
     return 0
 
 
+SEED_FINAL = {"DW": 10e-8, "DF+WF": 20e-8, "DW-schedule": 10e-8}  # seed, about (machine A; C: DW-schedule)
+
+
+def cmd_figures(args) -> int:
+    """Seed-style figures: Fig. 1 per machine, emittance along s and final emittance per method."""
+    import matplotlib
+
+    matplotlib.use("Agg")  # the CLI writes files; the library never picks a backend
+    import matplotlib.pyplot as plt
+
+    from . import figures
+    from .config import load_machine_config
+    from .machine import Machine
+    from .report import save_figure
+    from .seed_facts import fig1_trajectories
+    from .study import load_results, machine_seed
+
+    os.makedirs(args.out, exist_ok=True)
+    written = []
+    for name in [n for n in (args.fig1 or "").split(",") if n]:
+        m = Machine(load_machine_config(name), seed=machine_seed(name, args.seed), bpm_resolution=0.0)
+        s, u10, u0 = fig1_trajectories(m)
+        fig, ax = plt.subplots(figsize=(8, 4.5))
+        figures.fig1(s, u10, u0, ax=ax)
+        ax.set_title(f"machine {name} (seed {args.seed}), uncorrected: " + ax.get_title().split(": ", 1)[-1])
+        written.append(save_figure(fig, args.out, f"fig1_{name}.png"))
+    results = [r for d in args.study for r in load_results(os.path.join(d, "results.jsonl"))]
+    by = {}
+    for r in results:
+        if r.get("overrides") or r.get("machine_overrides") or r["bpm_resolution"] != args.resolution:
+            continue  # the main tables: default settings at the chosen resolution
+        by.setdefault(r["machine"], {}).setdefault(r["recipe"], []).append(r)
+    for machine, recipes in sorted(by.items()):
+        fig, ax = plt.subplots(figsize=(8, 5))
+        figures.emittance_along_s(recipes, ax=ax, title=f"machine {machine}: emittance along the linac")
+        written.append(save_figure(fig, args.out, f"emittance_vs_s_{machine}.png"))
+        fig, ax = plt.subplots(figsize=(8, 5))
+        figures.final_emittance(recipes, ax=ax, title=f"machine {machine}: final emittance (line: median)",
+                                seed_values=None if machine.endswith("-bane") else SEED_FINAL)
+        written.append(save_figure(fig, args.out, f"final_emittance_{machine}.png"))
+    for f in written:
+        print(f)
+    return 0
+
+
 def cmd_report(args) -> int:
     from .report import make_report
 
@@ -207,6 +252,14 @@ def build_parser() -> argparse.ArgumentParser:
     machine_args(sp)
     sp.add_argument("path", help="output .json or .csv")
     sp.set_defaults(fn=cmd_export)
+
+    sp = sub.add_parser("figures", help="seed-style figures: Fig. 1, emittance along s and final emittance per method")
+    sp.add_argument("--fig1", default="A,B,C", help="machines for Fig. 1 (comma list; '' = none)")
+    sp.add_argument("--seed", type=int, default=1, help="misalignment seed for Fig. 1")
+    sp.add_argument("--study", action="append", default=[], help="study directory (repeatable)")
+    sp.add_argument("--resolution", type=float, default=1e-7, help="BPM resolution of the main tables [m]")
+    sp.add_argument("--out", default="out/figures")
+    sp.set_defaults(fn=cmd_figures)
 
     sp = sub.add_parser("report", help="plots from an MCAP log of a ROS run")
     sp.add_argument("log", help="the .mcap file")

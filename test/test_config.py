@@ -14,13 +14,23 @@ def _doc(name="A"):
 
 
 def test_shipped_machines_load_with_provenance():
-    assert available_machines() == ["A", "B", "C"]
-    a, c = load_machine_config("A"), load_machine_config("C")
-    assert (a.bunch_population, a.bunch_length, a.rf_phase, a.cut_tail, a.cut_head) == (6e9, 0.17e-3, 7.0, 3.0, 3.0)
-    assert (c.bunch_population, c.bunch_length, c.rf_phase, c.cut_tail, c.cut_head) == (8e9, 0.2e-3, 12.0, 2.0, 1.0)
-    for key, entry in provenance("A").items():
-        assert entry["status"] in ("seed", "derived", "chosen"), key
-        assert entry.get("why"), f"{key} has no documented reason"
+    assert available_machines() == ["A", "A-bane", "B", "B-bane", "C", "C-bane"]
+    for name in available_machines():
+        a = load_machine_config(name)
+        if name.startswith("C"):
+            assert (a.bunch_population, a.bunch_length, a.rf_phase, a.cut_tail, a.cut_head) == (8e9, 0.2e-3, 12.0, 2.0, 1.0)
+        else:
+            assert (a.bunch_population, a.bunch_length, a.rf_phase, a.cut_tail, a.cut_head) == (6e9, 0.17e-3, 7.0, 3.0, 3.0)
+        for key, entry in provenance(name).items():
+            assert entry["status"] in ("seed", "derived", "chosen", "calibrated"), key
+            assert entry.get("why"), f"{name}: {key} has no documented reason"
+    # a calibrated parameter names the seed fact it was calibrated against
+    calibrated = {k: e for k, e in provenance("A").items() if e["status"] == "calibrated"}
+    assert set(calibrated) == {"iris_radius", "first_half_cell_girders", "half_cell_energy_exponent"}
+    assert all("seed" in e["why"] for e in calibrated.values())
+    # the variants keep the earlier parameter set
+    assert load_machine_config("A-bane").iris_radius == 2.0e-3
+    assert load_machine_config("A-bane").half_cell_energy_exponent == 0.5
 
 
 @pytest.mark.parametrize("mutate, key", [

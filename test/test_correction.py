@@ -36,14 +36,14 @@ def growth(e, e0):
     return e / e0 - 1.0
 
 
-# stated factors: median (3 seeds) growth reduction against the uncorrected machine,
-# whose vertical emittance grows by about 1e4 here. Measured with the default settings
-# (svd_cut 1e-2): one-to-one 154, DFS 554, DFS-quad 95, WFS 331, DF+WF 384, MW 28353,
-# MW+DF 23620, DW 42042; the bounds keep a margin of 2-5 for noise. Methods that see
-# the wakefield (charge change) must do far better.
+# stated factors: median (3 seeds) growth reduction against the uncorrected machine.
+# Measured with the default settings on the seed-calibrated machine A (constant 9.5 m
+# cells, 2.6 mm iris; 40 GeV here): one-to-one 335, DFS 1917, DFS-quad 895, WFS 598,
+# DF+WF 743, MW 53590, MW+DF 14160, DW 224149; the bounds keep a margin of 2-4 for
+# noise. Methods that see the wakefield (charge change) must do far better.
 @pytest.mark.parametrize("method, factor", [
-    ("one-to-one", 50.0), ("DFS", 100.0), ("DFS-quad", 50.0), ("WFS", 100.0), ("DF+WF", 100.0),
-    ("MW", 5000.0), ("MW+DF", 5000.0), ("DW", 10000.0),
+    ("one-to-one", 100.0), ("DFS", 500.0), ("DFS-quad", 300.0), ("WFS", 200.0), ("DF+WF", 200.0),
+    ("MW", 10000.0), ("MW+DF", 5000.0), ("DW", 50000.0),
 ])
 def test_each_method_reduces_growth(cfg, uncorrected, initial, method, factor):
     ratios = []
@@ -135,3 +135,41 @@ def test_model_responses_run_and_settings_are_validated(cfg):
                 {"schedule": [{"until_s": 1, "method": "nope"}]}):
         with pytest.raises(ValueError):
             CorrectionSettings.from_dict(bad)
+
+
+def test_bounded_solve_respects_limits_where_clipping_would_not_be_optimal():
+    rng = np.random.default_rng(3)
+    a = rng.normal(size=(60, 8))
+    b = rng.normal(size=60) * 5.0
+    free = solve_window([(a, b, 1.0)], 0.0)
+    lo, hi = np.full(8, -0.5), np.full(8, 0.5)
+    assert np.any(np.abs(free) > 0.5)  # the free solution leaves the box
+    bounded = solve_window([(a, b, 1.0)], 0.0, bounds=(lo, hi))
+    clipped = np.clip(free, lo, hi)
+    assert np.all(bounded >= lo - 1e-12) and np.all(bounded <= hi + 1e-12)
+    cost = lambda x: float(np.sum((b + a @ x) ** 2))  # noqa: E731
+    assert cost(bounded) < cost(clipped) - 1e-6
+    # inside the box the bounded solve is the free one
+    assert np.allclose(solve_window([(a, b * 0.01, 1.0)], 0.0, bounds=(lo, hi)),
+                       solve_window([(a, b * 0.01, 1.0)], 0.0))
+
+
+def test_tikhonov_shrinks_the_solution_towards_zero():
+    rng = np.random.default_rng(4)
+    a = rng.normal(size=(40, 6))
+    b = rng.normal(size=40)
+    norms = [np.linalg.norm(solve_window([(a, b, 1.0)], 0.0, tikhonov=t)) for t in (0.0, 0.01, 1.0)]
+    assert norms[0] > norms[1] > norms[2] > 0
+
+
+def test_test_beams_follow_the_seed():
+    s = CorrectionSettings(method="DW", delta=0.01, charge_ratio=0.1)
+    (c1, w1), (c2, _) = s.terms()
+    assert c1 == BeamCondition(charge_ratio=0.1, energy_offset=0.01, energy_mode="constant") and w1 == 100.0
+    assert c2.energy_offset == -0.01
+    q = CorrectionSettings(method="DFS", energy_test="quads").terms()[0][0]
+    assert q.scale_f == q.scale_d == pytest.approx(1 / 1.01) and q.energy_offset == 0.0
+    (df, wd), (wf, ww) = CorrectionSettings(method="DF+WF", detuning=0.03, difference_weights="bpm").terms(1e-7)
+    assert (df.scale_f, df.scale_d) == (1.03, 1.03) and (wf.scale_f, wf.scale_d) == (1.03, 0.97)
+    assert df.charge_ratio == wf.charge_ratio == 1.0
+    assert wd == ww == pytest.approx((10e-6 ** 2 + 1e-7 ** 2) / (2 * 1e-7 ** 2))

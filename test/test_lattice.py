@@ -43,13 +43,17 @@ def test_one_bpm_every_two_girders(lat_a):
     assert lat.n_bpms == n_girders // 2
 
 
-def test_quadrupole_spacing_grows_like_sqrt_energy_in_whole_girders(lat_a):
-    cfg, lat = lat_a
+@pytest.mark.parametrize("exponent, n0", [(0.0, 5), (0.5, 3)])
+def test_quadrupole_spacing_follows_its_energy_exponent_in_whole_girders(exponent, n0):
+    """Half-cells of n0 (E/E0)^alpha whole girders: constant for the default machines
+    (alpha = 0, seed-calibrated), sqrt(E) for the earlier parameter set."""
+    cfg = load_machine_config("A", half_cell_energy_exponent=exponent, first_half_cell_girders=n0)
+    lat = build_lattice(cfg)
     girders = (lat.quad_half_cell - cfg.quadrupole_length) / cfg.girder_length
     assert np.allclose(girders, np.round(girders))
-    assert np.all(np.diff(girders) >= 0)
+    assert np.all(np.diff(girders) >= 0) and girders[0] == n0
     slope = np.polyfit(np.log(lat.quad_energy), np.log(lat.quad_half_cell - cfg.quadrupole_length), 1)[0]
-    assert slope == pytest.approx(0.5, abs=0.05)
+    assert slope == pytest.approx(exponent, abs=0.05)
 
 
 def test_flat_arrays_are_consistent(lat_a):

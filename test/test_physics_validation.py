@@ -59,8 +59,13 @@ def test_thin_lens_fodo_phase_advance_and_beta_from_tracking():
         assert beta == pytest.approx(2 * L * expect / math.sin(mu), rel=1e-9), name
 
 
+# the default machines have constant cells (seed-calibrated); the sqrt(E) lattice builder and
+# its matched spacing steps are checked on the earlier parameter set, which uses them
+SQRT_E = dict(half_cell_energy_exponent=0.5, first_half_cell_girders=3)
+
+
 def test_beta_grows_like_sqrt_energy_and_transitions_are_matched():
-    m = Machine(load_machine_config("A"), seed=None)
+    m = Machine(load_machine_config("A", **SQRT_E), seed=None)
     d = m.design_optics()
     lat = m.lattice
     f = lat.quad_chain == 0
@@ -77,8 +82,17 @@ def test_beta_grows_like_sqrt_energy_and_transitions_are_matched():
 
 
 # ------------------------------------------------------------------ adiabatic damping
+def test_constant_cells_keep_beta_constant():
+    m = Machine(load_machine_config("A"), seed=None)
+    d, lat = m.design_optics(), m.lattice
+    assert np.ptp(lat.quad_half_cell) == 0.0
+    f = lat.quad_chain == 0
+    expected = 2 * lat.quad_half_cell[0] * (1 + math.sin(math.pi / 4))
+    assert np.max(np.abs(d.quad_beta_x[f] / expected - 1)) < 0.01
+
+
 def test_adiabatic_damping_amplitude_scales_as_e_to_minus_quarter():
-    m = Machine(single_particle_cfg(), seed=None)
+    m = Machine(single_particle_cfg(**SQRT_E), seed=None)
     m.set_corrector_kicks(y=np.r_[1e-6, np.zeros(m.n_correctors - 1)])
     p = m.pulse(force_tracking=True)
     lat = m.lattice
@@ -230,7 +244,113 @@ def _final_spread(name, flip=False):
 
 def test_rf_phase_sign_reduces_machine_c_energy_spread():
     a, c = _final_spread("A"), _final_spread("C")
-    # seed: C's correlated spread is reduced (by about 2); we find 3.8x (docs/validation.md)
-    assert c < a / 2
+    # seed: C's correlated spread is reduced (by about 2; test_seed_facts.py checks 1.5-3x)
+    assert c < a / 1.5
     # the wrong sign makes C's spread larger than A's instead
     assert _final_spread("C", flip=True) > _final_spread("A", flip=True)
+
+
+# ------------------------------------------------------------------ slice-integrated wakes
+def test_wake_second_antiderivatives_equal_numerical_double_integrals():
+    from scipy.integrate import quad
+
+    from clic_vacc import wakes
+
+    s0, s1 = 2.6e-4, 4.2e-4
+    for s in (1e-7, 3e-5, 0.99 * s0, 1.01 * s0, 6e-4, 1.2e-3):
+        wt = lambda v: 1 - (1 + math.sqrt(v / s0)) * math.exp(-math.sqrt(v / s0))  # noqa: E731
+        wl = lambda v: math.exp(-math.sqrt(v / s1))  # noqa: E731
+        ref_t = quad(lambda u: quad(wt, 0, u, epsrel=1e-13)[0], 0, s, epsrel=1e-12)[0]
+        ref_l = quad(lambda u: quad(wl, 0, u, epsrel=1e-13)[0], 0, s, epsrel=1e-12)[0]
+        assert wakes.f2_transverse(np.array([s]), s0)[0] == pytest.approx(ref_t, rel=1e-9)
+        assert wakes.f2_longitudinal(np.array([s]), s1)[0] == pytest.approx(ref_l, rel=1e-9)
+    assert wakes.f2_transverse(np.array([-1e-4]), s0)[0] == 0.0  # causality
+
+
+def _exact_loss(cfg, z):
+    """Beam loading [eV/m] at z of the continuous cut Gaussian (independent quadrature)."""
+    from scipy.integrate import quad
+
+    from clic_vacc import wakes
+
+    sz = cfg.bunch_length
+    zh, zt = cfg.cut_head * sz, -cfg.cut_tail * sz
+    norm = 0.5 * (math.erf(zh / (math.sqrt(2) * sz)) - math.erf(zt / (math.sqrt(2) * sz)))
+    lam = lambda v: math.exp(-v * v / (2 * sz * sz)) / (math.sqrt(2 * math.pi) * sz) / norm  # noqa: E731
+    s1 = wakes.bane_s1(cfg.iris_radius, cfg.cell_gap, cfg.cell_period)
+    # u = sqrt(s) removes the square-root cusp of W_L at s = 0
+    integral = quad(lambda u: lam(z + u * u) * math.exp(-u / math.sqrt(s1)) * 2 * u, 0, math.sqrt(zh - z),
+                    epsabs=0, epsrel=1e-12, limit=200)[0]
+    return 1.602176634e-19 * cfg.bunch_population * wakes.longitudinal_amplitude(cfg.iris_radius) * integral
+
+
+@pytest.mark.parametrize("name", ["A", "C"])
+def test_beam_loading_of_the_default_slicing_equals_the_exact_convolution(name):
+    from clic_vacc import wakes
+    from clic_vacc.beam import make_bunch
+    from clic_vacc.lattice import beam_loss_per_metre
+
+    cfg = load_machine_config(name)
+    b = make_bunch(cfg.bunch_length, cfg.cut_tail, cfg.cut_head, cfg.n_slices, cfg.n_energies, cfg.energy_spread)
+    loss = beam_loss_per_metre(cfg, b, cfg.bunch_population)
+    centre = int(np.argmin(np.abs(b.z)))
+    exact = _exact_loss(cfg, float(b.z[centre]))
+    assert loss[centre] == pytest.approx(exact, rel=2e-3)
+    # the point-slice model (centres, half the self term) misses by more: the test can fail
+    point = wakes.longitudinal_loss_point(b.z, cfg.bunch_population * b.slice_weight, cfg.iris_radius,
+                                          cfg.cell_gap, cfg.cell_period)
+    assert abs(point[centre] / exact - 1) > 2e-3
+
+
+# ------------------------------------------------------------------ run-time conditions
+def test_wakes_switch_at_run_time_without_rebuilding_the_lattice():
+    cfg = load_machine_config("A", final_energy=30e9, bpm_resolution=0.0)
+    m = Machine(cfg, seed=3)
+    k1l, n_q = m.lattice.quad_k1l.copy(), m.n_correctors
+    m.set_wakes(transverse=False, longitudinal=False)
+    off = m.pulse(force_tracking=True)
+    assert m.n_correctors == n_q and np.array_equal(m.lattice.quad_k1l, k1l)
+    # the transverse switch equals a machine without the transverse wake
+    ref = Machine(cfg.replace(transverse_wake=False), seed=3)
+    m.set_wakes(transverse=False, longitudinal=True)
+    assert np.array_equal(m.pulse(force_tracking=True).bpm_y, ref.pulse(force_tracking=True).bpm_y)
+    m.set_wakes(True, True)
+    on = m.pulse(force_tracking=True)
+    assert np.max(np.abs(on.bpm_y - off.bpm_y)) > 1e-6  # the wakes matter on this machine
+
+
+def _mean_final_energy(m):
+    _, fin = m.track_truth()
+    assert fin.weight.min() > 0
+    return float(np.average(fin.energy, weights=fin.weight))
+
+
+def test_beam_loading_compensation_keeps_a_charge_test_beam_at_p0():
+    cfg = load_machine_config("A", final_energy=60e9)
+    m = Machine(cfg, seed=None)
+    e_nominal = _mean_final_energy(m)
+    m.set_bunch_population(0.1 * cfg.bunch_population)
+    assert m.condition.rf_scale < 1.0
+    assert _mean_final_energy(m) == pytest.approx(e_nominal, rel=1e-12)
+    m.set_wakes(longitudinal=False)  # no loading at all: compensated too
+    assert _mean_final_energy(m) == pytest.approx(e_nominal, rel=1e-12)
+    # without compensation the N/10 beam is off energy (it loses less to the wake)
+    plain = Machine(cfg.replace(beam_loading_compensation=False), seed=None)
+    plain.set_bunch_population(0.1 * cfg.bunch_population)
+    assert _mean_final_energy(plain) / e_nominal - 1 > 1e-3
+
+
+def test_constant_energy_offset_is_the_same_all_along_the_linac():
+    cfg = load_machine_config("A", final_energy=60e9)
+    m = Machine(cfg, seed=None)
+    e0 = _mean_final_energy(m)
+    m.set_energy_offset(0.01, mode="constant")
+    assert _mean_final_energy(m) / e0 - 1 == pytest.approx(0.01, rel=1e-9)
+    m.set_energy_offset(0.01, mode="injection")  # fades like 1/E
+    assert _mean_final_energy(m) / e0 - 1 == pytest.approx(0.01 * cfg.injection_energy / e0, rel=0.05)
+    # the model's design particle agrees: responses of a constant offset = chains scaled by 1/(1 + delta)
+    from clic_vacc.optics import design_response
+
+    rc = design_response(m.lattice, cfg, 0.01, mode="constant")[1]
+    rq = design_response(m.lattice, cfg, 0.0, 1 / 1.01, 1 / 1.01)[1]
+    assert np.allclose(rc * 1.01, rq, rtol=1e-9, atol=1e-12)

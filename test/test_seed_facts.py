@@ -26,7 +26,7 @@ SPREAD_RATIO = (1.5, 3.0)
 CELLS_800 = (72.0, 88.0)
 SPAN_CELLS = (8.0, 10.0)
 FIG1_MACHINES = 10
-DFWF_MACHINES = 2  # per family in the suite (20 in bench/seed_facts.py)
+DFWF_MACHINES = 1  # per family in the suite (20 per family in bench/seed_facts.py: 60 of 60 kept)
 
 
 @pytest.mark.parametrize("name", ["A", "B", "C"])

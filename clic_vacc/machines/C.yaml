@@ -10,18 +10,18 @@ parameters:
   rf_frequency: {value: 29.985e+9, unit: Hz, status: chosen, why: "lambda = 10.0 mm, the 30 GHz CLIC drive"}
   rf_phase: {value: 12.0, unit: deg, status: seed, why: "positive: tail gains more energy than head, compensating the longitudinal wake"}
   gradient: {value: 93.0e+6, unit: V/m, status: chosen, why: "unloaded peak; with the RF phase and beam loading the loaded mean is about 89 MV/m in the structures (fill factor 0.80 incl. quadrupole slots), so 9->250 GeV fits about 3200 m"}
-  iris_radius: {value: 2.0e-3, unit: m, status: chosen, why: "a/lambda = 0.2, typical 30 GHz CLIC structure"}
-  cell_gap: {value: 2.67e-3, unit: m, status: chosen, why: "g/L = 0.8"}
+  iris_radius: {value: 2.6e-3, unit: m, status: calibrated, why: "seed Fig. 1 (the N/10 trajectory is nearly wake-free over 800 m): the smallest iris in 0.1 mm steps with every family's median Fig. 1 metric at least 10 % below 0.2 (A 0.14, B 0.15, C 0.18; 2.5 mm gives B and C 0.21); cross-check, seed: C's energy spread about half of A's, which holds for 2.3-2.8 mm (2.6 mm: 1.8x; 2.0 mm: 3.8x). a/lambda = 0.26; a/L = 0.78 extrapolates Bane's fits (quoted for a/L 0.34-0.69)"}
+  cell_gap: {value: 2.67e-3, unit: m, status: chosen, why: "g/L = 0.8 (iris thickness 0.67 mm)"}
   cell_period: {value: 3.333e-3, unit: m, status: chosen, why: "2pi/3 travelling wave: lambda/3"}
   structure_length: {value: 0.39, unit: m, status: chosen, why: "two structures per girder give fill factor 0.87 of the girder"}
   structures_per_girder: {value: 2, unit: "1", status: chosen, why: "each structure carries its own 10 um offset"}
-  girder_length: {value: 0.9, unit: m, status: derived, why: "50 BPMs (100 girders) span about 9 cells in the first 800 m"}
+  girder_length: {value: 0.9, unit: m, status: derived, why: "50 BPMs (100 girders) span about 9 cells (seed), with cells of about 10 m (80 cells in 800 m, seed)"}
   quadrupole_length: {value: 0.25, unit: m, status: chosen, why: "quadrupole slot between girders; modelled as drift-thin kick-drift"}
   phase_advance: {value: 90.0, unit: deg, status: chosen, why: "fixed phase advance per cell in both planes"}
-  first_half_cell_girders: {value: 3, unit: "1", status: derived, why: "gives about 80 FODO cells in the first 800 m with spacing growing like sqrt(E)"}
-  half_cell_energy_exponent: {value: 0.5, unit: "1", status: chosen, why: "half-cell length grows like E^0.5 in whole girders, so beta ~ sqrt(E) at fixed phase advance"}
+  first_half_cell_girders: {value: 5, unit: "1", status: calibrated, why: "seed's lattice counts: 84 FODO cells in the first 800 m (seed: about 80), 50 BPMs after a kick span 9.5 cells (seed: about 9), 45 windows of 18 quadrupoles overlapping 9 up to 2000 m (seed, machine B: 43); see half_cell_energy_exponent"}
+  half_cell_energy_exponent: {value: 0.0, unit: "1", status: calibrated, why: "constant FODO cells (9.5 m, beta constant, quadrupole strengths ~ E): the only (n0, alpha) with all three of the seed's lattice counts within 6 %; the earlier sqrt(E) scaling (n0 = 3) gives 76 cells, an 8-cell span and 29 windows to 2000 m"}
   bpm_every_girders: {value: 2, unit: "1", status: seed, why: "one BPM every two girders"}
-  match_transitions: {value: true, unit: "1", status: chosen, why: "4-quadrupole matching where the half-cell grows by one girder, so an aligned machine keeps its emittance"}
+  match_transitions: {value: true, unit: "1", status: chosen, why: "6-quadrupole matching where the half-cell grows by one girder (none with constant cells)"}
   bunch_population: {value: 8.0e+9, unit: particles, status: seed, why: "machine C"}
   bunch_length: {value: 0.2e-3, unit: m, status: seed, why: "rms sigma_z"}
   cut_tail: {value: 2.0, unit: sigma_z, status: seed, why: "machine C: cut at -2 sigma_z (tail)"}
