@@ -25,6 +25,7 @@ was applied; condition changes do not change it.
 """
 from __future__ import annotations
 
+import math
 import threading
 from collections import OrderedDict, deque
 from dataclasses import dataclass, field, replace
@@ -38,9 +39,9 @@ from .settings import (Limits, SettingError, check_energy_offset, check_kicks, c
 
 PLANES = ("x", "y")
 # request kinds
-KICKS_X, KICKS_Y, NAMED, POPULATION, ENERGY_OFFSET, QUAD_SCALING = (
-    "x", "y", "named", "population", "energy_offset", "quad_scaling")
-REQUEST_KINDS = (KICKS_X, KICKS_Y, NAMED, POPULATION, ENERGY_OFFSET, QUAD_SCALING)
+KICKS_X, KICKS_Y, NAMED, POPULATION, ENERGY_OFFSET, ENERGY_MODE, QUAD_SCALING = (
+    "x", "y", "named", "population", "energy_offset", "energy_offset_mode", "quad_scaling")
+REQUEST_KINDS = (KICKS_X, KICKS_Y, NAMED, POPULATION, ENERGY_OFFSET, ENERGY_MODE, QUAD_SCALING)
 CORRECTOR_KINDS = (KICKS_X, KICKS_Y, NAMED)
 # Requests waiting for their pulse, at most: a flood beyond this is rejected
 # (bounded memory) instead of queued for ever.
@@ -80,7 +81,8 @@ class Change:
     """A validated request waiting for its pulse."""
 
     kind: str  # one of REQUEST_KINDS
-    value: Any  # x/y: kick array; named: [(plane, index, kick)]; population/energy_offset: float; quad: (f, d)
+    value: Any  # x/y: kick array; named: [(plane, index, kick)]; population/energy_offset: float;
+    #             energy_offset_mode: a settings.ENERGY_OFFSET_MODES name; quad_scaling: (f, d)
     source: str  # where it came from (a topic name), for reports
     received_after: int  # the last pulse whose settings were fixed when it arrived
     effective: int  # the first pulse it applies to
@@ -133,7 +135,10 @@ class MachineControl:
 
         x/y: the full kick array [rad]; named: (names, positions) with names
         '<corrector>/<x|y>', -> [(plane, index, kick)]; population [particles
-        per bunch]; energy_offset [1] (injection mode); quad_scaling: [f, d].
+        per bunch]; energy_offset [1] (in the machine's current mode);
+        energy_offset_mode: one of settings.ENERGY_OFFSET_MODES (keeps the
+        offset; 'gradient' scales every structure's gradient); quad_scaling:
+        [f, d].
         """
         lim = self.limits
         if kind in (KICKS_X, KICKS_Y):
@@ -144,6 +149,8 @@ class MachineControl:
             return check_population(lim, value)
         if kind == ENERGY_OFFSET:
             return check_energy_offset(lim, value, "injection")[0]
+        if kind == ENERGY_MODE:
+            return check_energy_offset(lim, 0.0, value)[1]
         if kind == QUAD_SCALING:
             try:
                 v = np.asarray(value, dtype=float).ravel()
@@ -247,7 +254,10 @@ class MachineControl:
                 elif ch.kind == POPULATION:
                     m.set_bunch_population(ch.value)
                 elif ch.kind == ENERGY_OFFSET:
-                    m.set_energy_offset(ch.value, mode="injection")
+                    m.set_energy_offset(ch.value, mode=m.condition.energy_offset_mode)
+                elif ch.kind == ENERGY_MODE:  # as InProcessMachine always did: 'gradient' over the whole linac
+                    m.set_energy_offset(m.condition.energy_offset, mode=ch.value,
+                                        gradient_scaling_end=math.inf if ch.value == "gradient" else None)
                 elif ch.kind == QUAD_SCALING:
                     m.set_quad_scaling(*ch.value)
                 prep.applied.append(ch)
@@ -296,7 +306,8 @@ class MachineControl:
     def state(self) -> MachineState:
         """The state tags of the pulses computed now."""
         c = self.machine.condition
-        return MachineState(c.population, c.energy_offset, c.scale_f, c.scale_d, self.revision)
+        return MachineState(c.population, c.energy_offset, c.scale_f, c.scale_d, self.revision,
+                            c.energy_offset_mode, c.rf_scale)
 
     def readback(self) -> tuple[int, int, np.ndarray, np.ndarray]:
         """(corrector revision, applied_at_pulse_id, x, y) of the applied kicks [rad]."""
@@ -357,7 +368,8 @@ SECOND_PUBLISHER = "second publisher"
 DUPLICATE_NODE = "duplicate node"
 
 _FIELDS = (("bunch_population", "bunch population", "particles"), ("energy_offset", "energy offset", ""),
-           ("quad_scale_f", "quad_scale_f", ""), ("quad_scale_d", "quad_scale_d", ""))
+           ("energy_offset_mode", "energy offset mode", ""), ("quad_scale_f", "quad_scale_f", ""),
+           ("quad_scale_d", "quad_scale_d", ""))
 
 
 @dataclass(frozen=True)

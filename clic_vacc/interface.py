@@ -10,6 +10,7 @@ interface over `Machine` (studies, tests); the ROS adapter in
 from __future__ import annotations
 
 import abc
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -29,6 +30,8 @@ class MachineState:
     quad_scale_f: float
     quad_scale_d: float
     corrector_revision: int
+    energy_offset_mode: str = "injection"  # settings.ENERGY_OFFSET_MODES
+    rf_scale: float = 1.0  # RF amplitude (beam-loading compensation readback) [1]
 
 
 @dataclass
@@ -68,10 +71,12 @@ class DesignModel:
         self.lattice = lattice if lattice is not None else build_lattice(cfg)
         self._cache: dict = {}
 
-    def response(self, energy_offset: float = 0.0, scale_f: float = 1.0, scale_d: float = 1.0):
-        key = (float(energy_offset), float(scale_f), float(scale_d))
+    def response(self, energy_offset: float = 0.0, scale_f: float = 1.0, scale_d: float = 1.0,
+                 energy_mode: str = "injection"):
+        key = (float(energy_offset), float(scale_f), float(scale_d), energy_mode)
         if key not in self._cache:
-            self._cache[key] = design_response(self.lattice, self.cfg, *key)
+            self._cache[key] = design_response(self.lattice, self.cfg, *key[:3], mode=energy_mode,
+                                               gradient_end=math.inf)
         return self._cache[key]
 
 
@@ -105,8 +110,13 @@ class MachineInterface(abc.ABC):
 
     @abc.abstractmethod
     def set_condition(self, bunch_population: float | None = None, energy_offset: float | None = None,
-                      quad_scaling: tuple[float, float] | None = None) -> None:
-        """Set the beam/optics condition; returns once applied."""
+                      quad_scaling: tuple[float, float] | None = None,
+                      energy_offset_mode: str | None = None) -> None:
+        """Set the beam/optics condition; returns once applied.
+
+        energy_offset_mode (with energy_offset): 'injection' (default; the
+        offset fades as 1/E), 'constant' (the relative momentum offset is the
+        same all along the linac), 'gradient' (see settings.check_energy_offset)."""
 
     @abc.abstractmethod
     def acquire(self, n_pulses: int, upto_bpm: int | None = None) -> Acquisition:
@@ -160,13 +170,16 @@ class InProcessMachine(MachineInterface):
     def correctors(self):
         return self.machine.corrector_kicks()
 
-    def set_condition(self, bunch_population=None, energy_offset=None, quad_scaling=None) -> None:
-        from .control import ENERGY_OFFSET, POPULATION, QUAD_SCALING
+    def set_condition(self, bunch_population=None, energy_offset=None, quad_scaling=None,
+                      energy_offset_mode=None) -> None:
+        from .control import ENERGY_MODE, ENERGY_OFFSET, POPULATION, QUAD_SCALING
 
         c = self.control
         effective = c.next_effective()
-        requests = [(k, v) for k, v in ((POPULATION, bunch_population), (ENERGY_OFFSET, energy_offset),
-                                        (QUAD_SCALING, quad_scaling)) if v is not None]
+        requests = [(POPULATION, bunch_population)]
+        if energy_offset is not None:  # the mode first: the offset applies in it (default injection)
+            requests += [(ENERGY_MODE, energy_offset_mode or "injection"), (ENERGY_OFFSET, energy_offset)]
+        requests = [(k, v) for k, v in requests + [(QUAD_SCALING, quad_scaling)] if v is not None]
         for kind, v in requests:
             c.validate(kind, v)  # all or nothing
         for kind, v in requests:

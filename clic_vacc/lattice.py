@@ -5,7 +5,8 @@ The line is a sequence of half-cells. A half-cell is one quadrupole slot
 by n girders; each girder holds `structures_per_girder` accelerating
 structures with interconnect drifts around them, and a BPM sits at the
 downstream end of every `bpm_every_girders`-th girder. n starts at
-`first_half_cell_girders` and grows as round(n0 sqrt(E/E0)) in whole girders.
+`first_half_cell_girders` and grows as round(n0 (E/E0)^alpha) in whole girders
+(alpha = `half_cell_energy_exponent`; 1/2 gives beta ~ sqrt(E)).
 Quadrupoles are set for `phase_advance` per cell at their design energy;
 where n grows, six quadrupoles around the step are re-matched (thin-lens,
 damped least squares, scipy) so the periodic Twiss of the old sector is
@@ -136,20 +137,24 @@ def rf_wavenumber(cfg: MachineConfig) -> float:
     return 2.0 * math.pi * cfg.rf_frequency / C_LIGHT
 
 
-def slice_energy_gain(cfg: MachineConfig, bunch: SlicedBunch, population: float,
-                      gradient: float, length: float) -> np.ndarray:
-    """Energy gain of each slice in one structure [eV]: RF minus beam loading.
+def rf_gain_per_metre(cfg: MachineConfig, bunch: SlicedBunch) -> np.ndarray:
+    """RF energy gain of each slice per metre of structure [eV/m], no beam loading:
+    G cos(phi + k z) (z > 0 is the head, so a positive phase favours the tail)."""
+    return cfg.gradient * np.cos(math.radians(cfg.rf_phase) + rf_wavenumber(cfg) * bunch.z)
 
-    Sign convention: z > 0 is the head; gain = G L cos(phi + k z), so a
-    positive phase gives the tail (z < 0) more energy than the head.
-    """
-    k = rf_wavenumber(cfg)
-    gain = gradient * length * np.cos(math.radians(cfg.rf_phase) + k * bunch.z)
+
+def beam_loss_per_metre(cfg: MachineConfig, bunch: SlicedBunch, population: float) -> np.ndarray:
+    """Energy each slice loses to the longitudinal wake per metre of structure [eV/m]."""
+    return longitudinal_loss(bunch, population, cfg.iris_radius, cfg.cell_gap, cfg.cell_period)
+
+
+def slice_energy_gain(cfg: MachineConfig, bunch: SlicedBunch, population: float) -> np.ndarray:
+    """Energy gain of each slice in one structure of the design [eV]: RF minus
+    beam loading (if the machine's longitudinal wake is on)."""
+    gain = rf_gain_per_metre(cfg, bunch)
     if cfg.longitudinal_wake:
-        loss = longitudinal_loss(bunch.z, population * bunch.slice_weight,
-                                 cfg.iris_radius, cfg.cell_gap, cfg.cell_period)
-        gain = gain - loss * length
-    return gain
+        gain = gain - beam_loss_per_metre(cfg, bunch, population)
+    return gain * cfg.structure_length
 
 
 def _thin_fodo_k(half_cell: float, mu_deg: float) -> float:
@@ -216,7 +221,7 @@ def build_lattice(cfg: MachineConfig, bunch: SlicedBunch | None = None) -> Latti
     if bunch is None:
         bunch = make_bunch(cfg.bunch_length, cfg.cut_tail, cfg.cut_head, cfg.n_slices,
                            cfg.n_energies, cfg.energy_spread)
-    gain = slice_energy_gain(cfg, bunch, cfg.bunch_population, cfg.gradient, cfg.structure_length)
+    gain = slice_energy_gain(cfg, bunch, cfg.bunch_population)
     design_gain = float(np.dot(gain, bunch.slice_weight))
     if design_gain <= 0.0:
         raise ValueError("beam loading exceeds the RF gain: no acceleration")
@@ -234,7 +239,8 @@ def build_lattice(cfg: MachineConfig, bunch: SlicedBunch | None = None) -> Latti
     chain = F_CHAIN
     done = False
     while not done:
-        n = max(n_prev, int(round(cfg.first_half_cell_girders * math.sqrt(energy / cfg.injection_energy))))
+        n = max(n_prev, int(round(cfg.first_half_cell_girders
+                                  * (energy / cfg.injection_energy) ** cfg.half_cell_energy_exponent)))
         n_prev = n
         # quadrupole slot
         etype += [DRIFT, QUADRUPOLE, DRIFT]

@@ -12,24 +12,25 @@ transmission, final emittance, optionally the emittance along s).
   optics.py        the design optics and model responses
 Speed: for a fixed longitudinal condition the transverse motion is exactly
 linear in the kicks, so pulses are base + R theta (linear_model.py); a
-pulse whose centroids exceed `linear_guard` is tracked in full instead, so
-beam loss (not linear) is never hidden. test/test_machine.py checks linear
-pulses against tracking.
+pulse that could lose beam (not linear), by an exact bound on how close the
+bunch comes to the iris, is tracked in full instead, so a loss is never
+hidden. test/test_machine.py checks linear pulses against tracking.
 """
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from . import kernels
-from .beam import correlated_energy_spread, make_bunch
+from .beam import SlicedBunch, correlated_energy_spread, make_bunch
 from .config import MachineConfig, load_machine_config
 from .errors import Misalignment
-from .lattice import Lattice, build_lattice
-from .linear_model import ConditionCache
+from .lattice import Lattice, beam_loss_per_metre, build_lattice, rf_gain_per_metre
+from .linear_model import ConditionCache, Reach
 from .optics import DesignOptics, design_optics, design_response  # noqa: F401 (re-exported)
 from .settings import (ENERGY_OFFSET_MODES, Condition, Limits, SettingError, check_energy_offset,  # noqa: F401
                        check_kicks, check_population, check_quad_scaling)
@@ -65,6 +66,20 @@ class Pulse:
     tracked: bool = False  # True if fully tracked, False if from the exact linear model
 
 
+@functools.lru_cache(maxsize=8)
+def design(cfg: MachineConfig) -> tuple[SlicedBunch, Lattice]:
+    """The sliced bunch and the design lattice of a machine configuration.
+
+    Cached: every machine of a study shares its configuration's lattice (it
+    is never modified; only its compiled form is added lazily)."""
+    from threadpoolctl import threadpool_limits
+
+    bunch = make_bunch(cfg.bunch_length, cfg.cut_tail, cfg.cut_head, cfg.n_slices, cfg.n_energies,
+                       cfg.energy_spread)
+    with threadpool_limits(limits=1, user_api="blas"):  # reproducible bits in every process
+        return bunch, build_lattice(cfg, bunch)
+
+
 class Machine:
     """The virtual CLIC main linac.
 
@@ -85,9 +100,7 @@ class Machine:
                  noise_seed: int | None = None, bpm_resolution: float | None = None,
                  background_builds: bool = False):
         self.cfg = load_machine_config(cfg) if isinstance(cfg, str) else cfg
-        self.bunch = make_bunch(self.cfg.bunch_length, self.cfg.cut_tail, self.cfg.cut_head,
-                                self.cfg.n_slices, self.cfg.n_energies, self.cfg.energy_spread)
-        self.lattice: Lattice = build_lattice(self.cfg, self.bunch)
+        self.bunch, self.lattice = design(self.cfg)
         lat = self.lattice
         if isinstance(misalignment, str):
             misalignment = Misalignment.load(misalignment, lat)
@@ -108,10 +121,12 @@ class Machine:
                                          background=background_builds)
         self._kx = np.zeros(lat.n_quads)
         self._ky = np.zeros(lat.n_quads)
-        self._condition = Condition(self.cfg.bunch_population)
+        self._condition = Condition(self.cfg.bunch_population, transverse_wake=self.cfg.transverse_wake,
+                                    longitudinal_wake=self.cfg.longitudinal_wake)
         self._revision = 0
         self._pulse_id = 0
         self._design: DesignOptics | None = None
+        self._mean_loss_per_particle: float | None = None
 
     # ------------------------------------------------------------------ layout
     @property
@@ -164,9 +179,37 @@ class Machine:
         self._revision += 1
         return self._revision
 
+    def rf_scale_for(self, population: float, longitudinal_wake: bool) -> float:
+        """RF amplitude that keeps the mean energy gain per structure at the
+        design value for this bunch population (beam-loading compensation,
+        when the machine has it; else 1)."""
+        if not self.cfg.beam_loading_compensation:
+            return 1.0
+        b, cfg = self.bunch, self.cfg
+        w = b.slice_weight
+        # the loss is linear in the population: one slice-pair average per machine
+        if self._mean_loss_per_particle is None:
+            self._mean_loss_per_particle = float(w @ beam_loss_per_metre(cfg, b, 1.0))
+        loss = self._mean_loss_per_particle * float(population) if longitudinal_wake else 0.0
+        return (self.lattice.design_gain / cfg.structure_length + loss) / float(w @ rf_gain_per_metre(cfg, b))
+
     def set_bunch_population(self, population: float) -> int:
-        """Bunch population [particles per bunch], 0 < N <= 2x nominal."""
-        return self._set_condition(population=check_population(self.limits, population))
+        """Bunch population [particles per bunch], 0 < N <= 2x nominal.
+
+        With beam_loading_compensation (machine file) the RF amplitude
+        follows, so the bunch keeps the design mean energy along the linac
+        (the N/10 test beam is at p0); `condition.rf_scale` is the readback."""
+        p = check_population(self.limits, population)
+        return self._set_condition(population=p, rf_scale=self.rf_scale_for(p, self._condition.longitudinal_wake))
+
+    def set_wakes(self, transverse: bool | None = None, longitudinal: bool | None = None) -> int:
+        """Switch the wakefields on or off for the following pulses (simulation
+        truth studies only: the lattice and misalignments stay the same)."""
+        c = self._condition
+        t = c.transverse_wake if transverse is None else bool(transverse)
+        lw = c.longitudinal_wake if longitudinal is None else bool(longitudinal)
+        return self._set_condition(transverse_wake=t, longitudinal_wake=lw,
+                                   rf_scale=self.rf_scale_for(c.population, lw))
 
     def set_energy_offset(self, delta: float, mode: str = "injection",
                           gradient_scaling_end: float | None = None) -> int:
@@ -182,8 +225,9 @@ class Machine:
 
     def reset_condition(self) -> int:
         """Nominal population, no energy offset, no chain scaling."""
-        return self._set_condition(population=self.cfg.bunch_population, energy_offset=0.0, scale_f=1.0,
-                                   scale_d=1.0)
+        n = self.cfg.bunch_population
+        return self._set_condition(population=n, energy_offset=0.0, scale_f=1.0, scale_d=1.0,
+                                   rf_scale=self.rf_scale_for(n, self._condition.longitudinal_wake))
 
     # --------------------------------------------------------------- internals
     def _track(self, c: Condition, kx, ky, **kw):
@@ -220,16 +264,17 @@ class Machine:
         if lm is None:
             tracked = True  # no linear model (yet): track this pulse
         else:
-            bx = lm.base_x[:n_read] + lm.resp_x[:n_read] @ self._kx
-            by = lm.base_y[:n_read] + lm.resp_y[:n_read] @ self._ky
-            # the linear model is exact while nothing is lost; large centroids hint at
-            # losses (not linear), so such pulses are tracked instead
-            if np.all(np.isfinite(bx)) and np.all(np.isfinite(by)) and \
-                    max(np.max(np.abs(bx + m.bpm_dx[:n_read])), np.max(np.abs(by + m.bpm_dy[:n_read]))) \
-                    < self.cfg.linear_guard:
+            bx, by = np.empty(n_read), np.empty(n_read)
+            kernels.affine(lm.base_x, lm.resp_x, self._kx, n_read, bx)
+            kernels.affine(lm.base_y, lm.resp_y, self._ky, n_read, by)
+            # exact while nothing is lost: take it from the model only where the bound
+            # proves the bunch stays inside the iris (linear_model.py), else track
+            upto = nb if upto_bpm is None else n_read - 1
+            if self.conditions.loss_free_bound(c, self._kx, self._ky, upto) < self.cfg.iris_radius:
                 if upto_bpm is None:
-                    ux = lm.final_base_x + np.tensordot(self._kx, lm.final_resp_x, axes=(0, 0))
-                    uy = lm.final_base_y + np.tensordot(self._ky, lm.final_resp_y, axes=(0, 0))
+                    ux, uy = np.empty_like(lm.final_base_x), np.empty_like(lm.final_base_y)
+                    kernels.affine_final(lm.final_base_x, lm.final_resp_x, self._kx, ux)
+                    kernels.affine_final(lm.final_base_y, lm.final_resp_y, self._ky, uy)
                     ex, ey = self._final_emittance(lm.weight, lm.final_energy, ux, uy,
                                                    lm.final_sigx, lm.final_sigy)
                 else:
@@ -245,6 +290,8 @@ class Machine:
             # kicks or losses): track them only for profiles, else take the cached ones
             out, fin, _ = self._track(c, self._kx, self._ky, want_profile=profile,
                                       upto_bpm=upto_bpm, track_sigma=profile)
+            if np.all(fin.weight > 0.0):  # lost nothing: a reference for later linear pulses
+                self.conditions.remember(c, Reach.from_track(self._kx, self._ky, out.max_offset, upto_bpm))
             bx, by, trans = out.x[:n_read], out.y[:n_read], out.transmission[:n_read]
             if upto_bpm is None:
                 ux = np.stack([fin.x, fin.xp], 1)

@@ -92,8 +92,11 @@ def design_response(lat: Lattice, cfg: MachineConfig, energy_offset: float = 0.0
     e0 = cfg.injection_energy
     if mode == "injection":
         e0 = e0 * (1.0 + energy_offset)
-    else:
+    elif mode == "gradient":
         factor[lat.struct_s < gradient_end] = 1.0 + energy_offset
+    else:  # constant relative offset all along
+        e0 = e0 * (1.0 + energy_offset)
+        factor[:] = 1.0 + energy_offset
     lon = kernels.Longitudinal(chain_strengths(lat, scale_f, scale_d), factor,
                                np.array([lat.design_gain / cfg.structure_length]), np.zeros(1),
                                np.zeros((1, 1)), np.zeros(1, dtype=np.int64), 1)
@@ -106,5 +109,6 @@ def design_response(lat: Lattice, cfg: MachineConfig, energy_offset: float = 0.0
     rx, ry = np.zeros((nb, nq)), np.zeros((nb, nq))
     fx, fy = np.zeros((nq, 1, 2)), np.zeros((nq, 1, 2))
     cl = lat.compiled()
-    kernels.corrector_responses(cl.arrays, lon, cl.quad_action, lat.quad_energy, np.ones(1), snap, rx, ry, fx, fy)
+    kernels.corrector_responses(cl.arrays, lon, cl.quad_action, lat.quad_energy, np.ones(1), snap, rx, ry, fx, fy,
+                                np.zeros(nq))
     return rx, ry

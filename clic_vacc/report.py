@@ -17,7 +17,7 @@ import os
 
 import numpy as np
 
-N_STATE = 8  # state prefix of /clic/bpm/* (msg_docs/topics.md)
+N_STATE = 8  # state prefix of /clic/bpm/* in logs whose layout does not list its state_fields
 
 
 def read_messages(path: str, topics: set[str]):
@@ -73,8 +73,9 @@ def load_run(path: str) -> dict:
         raise ValueError(f"{path}: no /clic/layout message; is this a clic_vacc run log?")
     layout = json.loads(raw["/clic/layout"][0][1].data)
     nominal = float(layout["nominal_bunch_population"])
+    n_state = len(layout.get("state_fields", ())) or N_STATE  # msg_docs/topics.md
     bpm = [_array(m) for _, m in raw["/clic/bpm/y"]]
-    state = {int(a[0]): a[:N_STATE] for a in bpm}
+    state = {int(a[0]): a[:n_state] for a in bpm}
     is_nominal = {pid: (s[3] == nominal and s[4] == 0.0 and s[5] == 1.0 and s[6] == 1.0) for pid, s in state.items()}
     truth = np.array([_array(m) for _, m in raw["/clic/truth/emittance"]]) if raw["/clic/truth/emittance"] \
         else np.zeros((0, 3))
@@ -84,7 +85,7 @@ def load_run(path: str) -> dict:
     progress = [json.loads(m.data) for _, m in raw["/clic/correction/progress"]]
     summary = json.loads(raw["/clic/correction/summary"][-1][1].data) if raw["/clic/correction/summary"] else None
     readback = _array(raw["/clic/corrector/readback"][-1][1]) if raw["/clic/corrector/readback"] else None
-    return dict(layout=layout, bpm=bpm, is_nominal=is_nominal, truth=truth, truth_t=truth_t,
+    return dict(layout=layout, n_state=n_state, bpm=bpm, is_nominal=is_nominal, truth=truth, truth_t=truth_t,
                 progress_t=progress_t, profiles=profiles,
                 progress=progress, summary=summary, readback=readback, error=raw.get("_error"))
 
@@ -110,8 +111,9 @@ def make_report(path: str, out_dir: str) -> list[str]:
 
     fig, ax = plt.subplots(figsize=(9, 4.5))
     if nominal_bpm:
-        ax.plot(s_bpm, nominal_bpm[0][N_STATE:] * 1e6, ".", ms=2, label=f"pulse {int(nominal_bpm[0][0])} (first)")
-        ax.plot(s_bpm, nominal_bpm[-1][N_STATE:] * 1e6, ".", ms=2, label=f"pulse {int(nominal_bpm[-1][0])} (last)")
+        n_state = run["n_state"]
+        ax.plot(s_bpm, nominal_bpm[0][n_state:] * 1e6, ".", ms=2, label=f"pulse {int(nominal_bpm[0][0])} (first)")
+        ax.plot(s_bpm, nominal_bpm[-1][n_state:] * 1e6, ".", ms=2, label=f"pulse {int(nominal_bpm[-1][0])} (last)")
     ax.set_xlabel("s [m]")
     ax.set_ylabel("BPM reading y [um]")
     ax.set_title("vertical trajectory at the nominal condition")

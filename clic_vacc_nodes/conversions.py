@@ -19,6 +19,7 @@ from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
 from clic_vacc.control import Frame as BpmFrame
 from clic_vacc.interface import Layout, MachineState
+from clic_vacc.settings import ENERGY_OFFSET_MODES
 
 # ------------------------------------------------------------------- topics
 TOPIC_MACHINE_CONFIG = "/clic/machine_config"
@@ -31,6 +32,7 @@ TOPIC_SETPOINT_Y = "/clic/corrector/y/setpoint"
 TOPIC_SETPOINT_NAMED = "/clic/corrector/setpoint_named"
 TOPIC_POPULATION = "/clic/beam/bunch_population"
 TOPIC_ENERGY_OFFSET = "/clic/beam/energy_offset"
+TOPIC_ENERGY_OFFSET_MODE = "/clic/beam/energy_offset_mode"
 TOPIC_QUAD_SCALING = "/clic/optics/quad_scaling"
 TOPIC_DIAGNOSTICS = "/diagnostics"
 TOPIC_TRUTH_EMITTANCE = "/clic/truth/emittance"
@@ -74,12 +76,15 @@ STREAM_SUB_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=STREAM_SUB_DE
 
 # ------------------------------------------------------------- BPM messages
 # data = [pulse_id, stamp_sec, stamp_nanosec, bunch_population, energy_offset,
-#         quad_scale_f, quad_scale_d, corrector_revision, reading_0 .. reading_{n-1}]
+#         quad_scale_f, quad_scale_d, corrector_revision, energy_offset_mode,
+#         reading_0 .. reading_{n-1}]
+# energy_offset_mode is an index into ENERGY_OFFSET_MODES (the layout's
+# "energy_offset_modes": 0 injection, 1 gradient, 2 constant).
 STATE_FIELDS = ("pulse_id", "stamp_sec", "stamp_nanosec", "bunch_population", "energy_offset",
-                "quad_scale_f", "quad_scale_d", "corrector_revision")
+                "quad_scale_f", "quad_scale_d", "corrector_revision", "energy_offset_mode")
 N_STATE = len(STATE_FIELDS)
 I_PULSE_ID, I_STAMP_SEC, I_STAMP_NSEC, I_POPULATION, I_ENERGY_OFFSET, I_SCALE_F, I_SCALE_D, \
-    I_REVISION = range(N_STATE)
+    I_REVISION, I_ENERGY_MODE = range(N_STATE)
 BPM_DIM_LABEL = "state+bpm"
 
 # Readback: [corrector_revision, applied_at_pulse_id, x_0..x_{m-1}, y_0..y_{m-1}]
@@ -111,7 +116,8 @@ def float_multi_array(values, label: str = "", dims: Sequence[tuple[str, int]] |
 def bpm_message(pulse_id: int, stamp_sec: int, stamp_nanosec: int, state: MachineState,
                 readings: np.ndarray) -> Float64MultiArray:
     head = (pulse_id, stamp_sec, stamp_nanosec, state.bunch_population, state.energy_offset,
-            state.quad_scale_f, state.quad_scale_d, state.corrector_revision)
+            state.quad_scale_f, state.quad_scale_d, state.corrector_revision,
+            ENERGY_OFFSET_MODES.index(state.energy_offset_mode))
     values = np.concatenate([np.asarray(head, dtype=np.float64), np.asarray(readings, dtype=np.float64)])
     return float_multi_array(values, BPM_DIM_LABEL)
 
@@ -125,8 +131,9 @@ def decode_bpm(msg: Float64MultiArray, n_bpms: int | None = None) -> BpmFrame:
 
 
 def state_from_values(d) -> MachineState:
+    """The tags of a BPM message (rf_scale is not tagged: it follows the population)."""
     return MachineState(float(d[I_POPULATION]), float(d[I_ENERGY_OFFSET]), float(d[I_SCALE_F]),
-                        float(d[I_SCALE_D]), int(d[I_REVISION]))
+                        float(d[I_SCALE_D]), int(d[I_REVISION]), ENERGY_OFFSET_MODES[int(d[I_ENERGY_MODE])])
 
 
 def readback_message(revision: int, applied_at: int, x: np.ndarray, y: np.ndarray) -> Float64MultiArray:
@@ -159,6 +166,7 @@ def layout_document(layout: Layout, latency_pulses: int, chain_letters=("F", "D"
         "bpm_resolution": float(layout.bpm_resolution),
         "latency_pulses": int(latency_pulses),
         "state_fields": list(STATE_FIELDS),
+        "energy_offset_modes": list(ENERGY_OFFSET_MODES),
         "units": {"bpm_s": "m", "bpm_energy": "eV", "corrector_s": "m", "corrector_energy": "eV",
                   "corrector_limit": "rad", "nominal_bunch_population": "particles per bunch",
                   "bpm_resolution": "m", "readings": "m", "kicks": "rad"},
@@ -179,6 +187,9 @@ def layout_from_document(doc: dict) -> tuple[Layout, int]:
         bpm_resolution=float(doc["bpm_resolution"]))
     if list(doc.get("state_fields", STATE_FIELDS)) != list(STATE_FIELDS):
         raise ValueError(f"layout state_fields {doc.get('state_fields')} differ from {list(STATE_FIELDS)}")
+    if list(doc.get("energy_offset_modes", ENERGY_OFFSET_MODES)) != list(ENERGY_OFFSET_MODES):
+        raise ValueError(f"layout energy_offset_modes {doc.get('energy_offset_modes')} differ from "
+                         f"{list(ENERGY_OFFSET_MODES)}")
     return lay, int(doc.get("latency_pulses", 0))
 
 

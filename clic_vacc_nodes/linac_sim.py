@@ -71,7 +71,8 @@ STARTUP_CHECK_S = 3.0
 EXIT_TOPICS_TAKEN = 3
 MACHINE_TOPICS = (cv.TOPIC_MACHINE_CONFIG, cv.TOPIC_LAYOUT, cv.TOPIC_BPM_X, cv.TOPIC_BPM_Y, cv.TOPIC_READBACK,
                   cv.TOPIC_TRUTH_EMITTANCE, cv.TOPIC_TRUTH_PROFILE, cv.TOPIC_SETPOINT_X, cv.TOPIC_SETPOINT_Y,
-                  cv.TOPIC_SETPOINT_NAMED, cv.TOPIC_POPULATION, cv.TOPIC_ENERGY_OFFSET, cv.TOPIC_QUAD_SCALING)
+                  cv.TOPIC_SETPOINT_NAMED, cv.TOPIC_POPULATION, cv.TOPIC_ENERGY_OFFSET, cv.TOPIC_ENERGY_OFFSET_MODE,
+                  cv.TOPIC_QUAD_SCALING)
 
 # name -> (default, description, range (lo, hi) or None). Declared up front,
 # read only (restart the node to change them), listed by --help.
@@ -197,6 +198,7 @@ class LinacSim(Node):
             lambda m: ("named", (list(m.name), cv.from_float_array(m.position))))
         sub(Float64, cv.TOPIC_POPULATION, lambda m: ("population", float(m.data)))
         sub(Float64, cv.TOPIC_ENERGY_OFFSET, lambda m: ("energy_offset", float(m.data)))
+        sub(String, cv.TOPIC_ENERGY_OFFSET_MODE, lambda m: ("energy_offset_mode", m.data))
         sub(Float64MultiArray, cv.TOPIC_QUAD_SCALING, lambda m: ("quad_scaling", cv.from_float_array(m.data)))
 
         self.pub_config.publish(String(data=self.config_text))
@@ -328,6 +330,7 @@ class LinacSim(Node):
             "pulse_id": self.pulses, "pulse_rate_hz": f"{rate:.1f}", "rate_hz_requested": self.rate_hz,
             "missed_pulses": self.missed_slots, "corrector_revision": s.corrector_revision,
             "bunch_population": s.bunch_population, "energy_offset": s.energy_offset,
+            "energy_offset_mode": s.energy_offset_mode, "rf_scale": s.rf_scale,
             "quad_scale_f": s.quad_scale_f, "quad_scale_d": s.quad_scale_d, "latency_pulses": self.latency,
             "pending_changes": c.pending(), "accepted_total": c.accepted, "rejected_total": c.rejected,
             "models_pending": self.machine.conditions.pending()})

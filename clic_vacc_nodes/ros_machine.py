@@ -42,6 +42,7 @@ under /m2.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import threading
 import time
@@ -118,7 +119,8 @@ class RosMachine(MachineInterface):
         self._pending = None  # confirmation of a request a stop interrupted (finish_pending)
 
         t = {k: cv.node_topic(k) for k in (cv.TOPIC_SETPOINT_X, cv.TOPIC_SETPOINT_Y, cv.TOPIC_POPULATION,
-                                             cv.TOPIC_ENERGY_OFFSET, cv.TOPIC_QUAD_SCALING, cv.TOPIC_LAYOUT,
+                                             cv.TOPIC_ENERGY_OFFSET, cv.TOPIC_ENERGY_OFFSET_MODE,
+                                             cv.TOPIC_QUAD_SCALING, cv.TOPIC_LAYOUT,
                                              cv.TOPIC_MACHINE_CONFIG, cv.TOPIC_READBACK, cv.TOPIC_BPM_X,
                                              cv.TOPIC_BPM_Y, cv.TOPIC_DIAGNOSTICS)}
         self.topics = {k: node.resolve_topic_name(v) for k, v in t.items()}
@@ -126,6 +128,7 @@ class RosMachine(MachineInterface):
         self.pub_y = node.create_publisher(Float64MultiArray, t[cv.TOPIC_SETPOINT_Y], cv.COMMAND_QOS)
         self.pub_pop = node.create_publisher(Float64, t[cv.TOPIC_POPULATION], cv.COMMAND_QOS)
         self.pub_delta = node.create_publisher(Float64, t[cv.TOPIC_ENERGY_OFFSET], cv.COMMAND_QOS)
+        self.pub_mode = node.create_publisher(String, t[cv.TOPIC_ENERGY_OFFSET_MODE], cv.COMMAND_QOS)
         self.pub_quad = node.create_publisher(Float64MultiArray, t[cv.TOPIC_QUAD_SCALING], cv.COMMAND_QOS)
         self.pub_diag = node.create_publisher(DiagnosticArray, t[cv.TOPIC_DIAGNOSTICS], cv.DIAGNOSTICS_QOS)
         node.create_subscription(String, t[cv.TOPIC_LAYOUT], self._on_layout, cv.LATCHED_QOS)
@@ -413,17 +416,22 @@ class RosMachine(MachineInterface):
         with self._cond:
             _, _, kx, ky = m.readback
             self._revision, self._effective = rev, at
-            self._target = MachineState(self._target.bunch_population, self._target.energy_offset,
-                                        self._target.quad_scale_f, self._target.quad_scale_d, rev)
+            self._target = dataclasses.replace(self._target, corrector_revision=rev)
             m.settle(self._target, at, kicks=(kx, ky))
 
-    def set_condition(self, bunch_population=None, energy_offset=None, quad_scaling=None) -> None:
+    def set_condition(self, bunch_population=None, energy_offset=None, quad_scaling=None,
+                      energy_offset_mode=None) -> None:
+        """As InProcessMachine: an energy offset comes with its mode (default
+        'injection'); without an offset the mode stays."""
         t = self._target
         pop = t.bunch_population if bunch_population is None else check_population(self.limits, bunch_population)
-        delta = t.energy_offset if energy_offset is None else check_energy_offset(self.limits, energy_offset)[0]
+        delta, mode = (t.energy_offset, t.energy_offset_mode) if energy_offset is None else (
+            check_energy_offset(self.limits, energy_offset)[0],
+            check_energy_offset(self.limits, 0.0, energy_offset_mode or "injection")[1])
         sf, sd = (t.quad_scale_f, t.quad_scale_d) if quad_scaling is None else \
             check_quad_scaling(self.limits, *quad_scaling)
-        target = MachineState(pop, delta, sf, sd, self._revision)
+        target = dataclasses.replace(t, bunch_population=pop, energy_offset=delta, energy_offset_mode=mode,
+                                     quad_scale_f=sf, quad_scale_d=sd)
         if target == t:
             return  # the machine already runs (and its readings are tagged) with this state
         m = self.matcher
@@ -435,6 +443,9 @@ class RosMachine(MachineInterface):
         if pop != t.bunch_population:
             self.pub_pop.publish(Float64(data=pop))
             topics.append(self.topics[cv.TOPIC_POPULATION])
+        if mode != t.energy_offset_mode:
+            self.pub_mode.publish(String(data=mode))
+            topics.append(self.topics[cv.TOPIC_ENERGY_OFFSET_MODE])
         if delta != t.energy_offset:
             self.pub_delta.publish(Float64(data=delta))
             topics.append(self.topics[cv.TOPIC_ENERGY_OFFSET])

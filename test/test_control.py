@@ -46,6 +46,21 @@ def test_setpoint_takes_effect_after_latency_pulses(machine, latency):
     np.testing.assert_array_equal(c.readback()[3], y)
 
 
+def test_energy_offset_mode_is_a_request_of_its_own(machine):
+    """The mode keeps the offset, an offset keeps the mode; both are tagged."""
+    c = MachineControl(machine, 0)
+    c.submit("energy_offset", 0.01)
+    c.pulse()
+    c.submit("energy_offset_mode", "constant")
+    _, st, _ = c.pulse()
+    assert (st.energy_offset, st.energy_offset_mode) == (0.01, "constant")
+    c.submit("energy_offset", -0.01)
+    _, st, _ = c.pulse()
+    assert (st.energy_offset, st.energy_offset_mode, st.corrector_revision) == (-0.01, "constant", 0)
+    with pytest.raises(SettingError, match="mode must be one of"):
+        c.submit("energy_offset_mode", "sideways")
+
+
 def test_one_revision_per_pulse_and_conditions_do_not_bump_it(machine):
     c = MachineControl(machine, 1)
     n = machine.n_correctors

@@ -194,6 +194,7 @@ def add_request_publishers(listener):
         "named": listener.publisher(cv.TOPIC_SETPOINT_NAMED, JointState, cv.COMMAND_QOS),
         "population": listener.publisher(cv.TOPIC_POPULATION, Float64, cv.COMMAND_QOS),
         "delta": listener.publisher(cv.TOPIC_ENERGY_OFFSET, Float64, cv.COMMAND_QOS),
+        "mode": listener.publisher(cv.TOPIC_ENERGY_OFFSET_MODE, String, cv.COMMAND_QOS),
         "quad": listener.publisher(cv.TOPIC_QUAD_SCALING, Float64MultiArray, cv.COMMAND_QOS),
     }
     for pub in listener.pubs.values():
@@ -440,22 +441,25 @@ def test_condition_changes_are_tagged(machine_run, layout):
     lis = machine_run["listener"]
     nominal = layout["nominal_bunch_population"]
     lis.pubs["population"].publish(Float64(data=0.1 * nominal))
+    lis.pubs["mode"].publish(String(data="constant"))
     lis.pubs["delta"].publish(Float64(data=-0.01))
     lis.pubs["quad"].publish(cv.float_multi_array([1.01, 0.99]))
 
     def tagged():
         f = _last_frame(lis)
         s = f.state
-        return f if (s.bunch_population, s.energy_offset, s.quad_scale_f, s.quad_scale_d) == \
-            (0.1 * nominal, -0.01, 1.01, 0.99) else None
+        return f if (s.bunch_population, s.energy_offset, s.energy_offset_mode, s.quad_scale_f, s.quad_scale_d) \
+            == (0.1 * nominal, -0.01, "constant", 1.01, 0.99) else None
 
     f = lis.wait_for(tagged, 10, "BPM tags with the new condition")
     assert f.state.corrector_revision == _readback(lis)[0]  # condition changes do not bump it
     lis.pubs["population"].publish(Float64(data=nominal))
+    lis.pubs["mode"].publish(String(data="injection"))
     lis.pubs["delta"].publish(Float64(data=0.0))
     lis.pubs["quad"].publish(cv.float_multi_array([1.0, 1.0]))
-    lis.wait_for(lambda: (lambda s: (s.bunch_population, s.energy_offset, s.quad_scale_f, s.quad_scale_d) ==
-                          (nominal, 0.0, 1.0, 1.0))(_last_frame(lis).state), 10, "nominal tags again")
+    lis.wait_for(lambda: (lambda s: (s.bunch_population, s.energy_offset, s.energy_offset_mode, s.quad_scale_f,
+                                     s.quad_scale_d) == (nominal, 0.0, "injection", 1.0, 1.0))(
+        _last_frame(lis).state), 10, "nominal tags again")
 
 
 def _bad_inputs(layout):
@@ -646,7 +650,9 @@ def test_dw_corrector_stops_on_a_foreign_condition_change(machine_run, layout):
     dw = start_process(node_command("dw_corrector", dict(timeout_s=10.0, linger_s=0.5)), env, tmp,
                        "dw_foreign.log")
     try:
-        lis.wait_for(lambda: lis.latest(cv.TOPIC_PROGRESS), 120, f"the first progress message ({dw.log_path})")
+        lis.wait_for(lambda: lis.latest(cv.TOPIC_PROGRESS) or dw.poll() is not None, 120,
+                     f"the first progress message ({dw.log_path})")
+        assert dw.poll() is None, dw.log_path.read_text()
         t = time.monotonic()
         lis.pubs["population"].publish(Float64(data=5.0e9))
         rc = dw.wait(60)

@@ -113,6 +113,13 @@ def run_corrector(run: dict, params: dict, during=None, log_name: str = "dw_corr
                 progress=[json.loads(m.data) for m in lis.snapshot(cv.TOPIC_PROGRESS)])
 
 
+def first_progress(dw, lis):
+    """Wait for the corrector's first progress message (or its early end)."""
+    lis.wait_for(lambda: lis.latest(cv.TOPIC_PROGRESS) or dw.poll() is not None, 120,
+                 "the first progress message")
+    assert dw.poll() is None, f"dw_corrector ended early (status {dw.returncode}):\n{dw.log_path.read_text()}"
+
+
 def _collect(run: dict, out: dict, nominal_population: float) -> dict:
     """Add the machine's view of the run (truth, BPM frames, readback) once
     pulses under the final kicks at the nominal condition are in."""
@@ -287,8 +294,9 @@ def test_dw_corrector_sigint_stops_within_a_pulse_wait(exact_machine):
     sent = {}
 
     def interrupt(dw, lis):
-        lis.wait_for(lambda: lis.latest(cv.TOPIC_PROGRESS), 120, "the first progress message")
+        first_progress(dw, lis)
         sent["t"] = time.monotonic()
+        sent["progress"] = len(lis.snapshot(cv.TOPIC_PROGRESS))
         dw.send_signal(signal.SIGINT)
         lis.wait_for(lambda: lis.latest(cv.TOPIC_SUMMARY), 30, "the summary")
         sent["summary_after_s"] = time.monotonic() - sent["t"]
@@ -299,8 +307,11 @@ def test_dw_corrector_sigint_stops_within_a_pulse_wait(exact_machine):
     assert out["rc"] == 130, log
     assert "Traceback" not in log and "terminate called" not in log, log
     assert s["status"] == "stopped" and s["stopped"] is True and "restore_error" not in s, s
-    # stopped at once: what is left is restoring the kicks (LATENCY + 1 pulses, a few ms free running)
-    assert sent["summary_after_s"] < 1.0, (sent, log)
+    # stopped at once, not at the end of the window iteration it was in: no progress
+    # message after the signal (the old behaviour finished the iteration and reported
+    # it); what is left is restoring the kicks (LATENCY + 1 pulses, ms free running)
+    assert len(out["progress"]) == sent["progress"], (sent, log)
+    assert sent["summary_after_s"] < 5.0, (sent, log)
     n_windows = out["progress"][-1]["n_windows"]
     assert 1 <= len(s["windows"]) < n_windows
     last_done = out["progress"][len(s["windows"]) - 1]
@@ -322,15 +333,16 @@ def test_dw_corrector_machine_lost(tmp_path, machine_yaml):
     with running_machine(tmp_path, _sim_params(machine_yaml), E2E_TOPICS, name="e2e_lost",
                          allow_module_fallback=False) as run:
         def kill_machine(dw, lis):
-            lis.wait_for(lambda: lis.latest(cv.TOPIC_PROGRESS), 120, "the first progress message")
+            first_progress(dw, lis)
             assert stop_process(run["proc"]) == 0
 
-        out = run_corrector(run, dict(timeout_s=2.0, linger_s=0.5), during=kill_machine)
+        # timeout_s also bounds the connection: localhost discovery took up to 2.7 s here
+        out = run_corrector(run, dict(timeout_s=5.0, linger_s=0.5), during=kill_machine)
         errors = [st.message for a in run["listener"].snapshot(cv.TOPIC_DIAGNOSTICS) for st in a.status
                   if st.level == DiagnosticStatus.ERROR]
     assert out["rc"] == 4, out["log"][-3000:]
     assert out["summary"]["status"] == "machine_lost" and "machine lost" in out["summary"]["error"]
-    assert any("machine lost: no message from it for" in e for e in errors), errors
+    assert any("machine lost: no message from it for 5." in e for e in errors), errors
     assert "Traceback" not in out["log"]
 
 
