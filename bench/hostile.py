@@ -137,11 +137,17 @@ def main() -> int:
                     if seconds:
                         time.sleep(max(0.0, t0 + seconds * (i + 1) / len(messages) - time.monotonic()))
                 dt = time.monotonic() - t0
-                time.sleep(1.2)  # the requests are all in (reliable, depth 10 keep_last on the machine side)
                 a1, r1, p1 = c.counters()
+                for _ in range(10):  # until the machine has handled everything that reached it
+                    a2, r2, p2 = c.counters()
+                    if (a2, r2) == (a1, r1):
+                        break
+                    a1, r1, p1 = a2, r2, p2
                 rate = (p1 - p0) / (time.monotonic() - t0)
-                line = (f"{label}: sent {len(messages)} in {dt:.1f} s -> accepted {a1 - a0}, rejected {r1 - r0}; "
-                        f"machine {rate:.0f} Hz (100 requested), still pulsing: {sim.poll() is None}")
+                lost = len(messages) - (a1 - a0) - (r1 - r0)
+                line = (f"{label}: sent {len(messages)} in {dt:.1f} s -> accepted {a1 - a0}, rejected {r1 - r0}, "
+                        f"never reached the machine {lost}; machine {rate:.0f} Hz (100 requested), still pulsing: "
+                        f"{sim.poll() is None}")
                 if expect_last is not None:
                     with c.cond:
                         ok = np.array_equal(c.readback[3], expect_last)
@@ -158,7 +164,7 @@ def main() -> int:
             phase("NaN/inf in every request type", bad)
             phase("wrong lengths (0, 1, n-1, n+1, 1e3, 1e5, 1e6 values)",
                   [(k, cv.float_multi_array(np.zeros(m))) for m in (0, 1, n - 1, n + 1, 1000, 100000, 1000000)
-                   for k in ("x", "y")])
+                   for k in ("x", "y")], 3.0)
             k = int(args.rate * args.seconds)
             phase(f"flood of invalid requests ({args.rate:g}/s)",
                   [("population", F64(data=-1.0))] * k, args.seconds)
