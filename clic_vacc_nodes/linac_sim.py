@@ -262,12 +262,14 @@ class LinacSim(Node):
         with self._diag_lock:
             self.pub_diag.publish(msg)
 
-    def _reject(self, topic: str, reason: str, value: Any, after: int, level=DiagnosticStatus.ERROR) -> None:
+    @staticmethod
+    def _value_text(value: Any) -> str:
         text = repr(value.tolist() if isinstance(value, np.ndarray) else value)
-        if len(text) > 200:
-            text = text[:197] + "..."
+        return text if len(text) <= 200 else text[:197] + "..."
+
+    def _reject(self, topic: str, reason: str, value: Any, after: int, level=DiagnosticStatus.ERROR) -> None:
         self._diag(level, f"{NODE_NAME}/input", reason,
-                   {"topic": topic, "value": text, "received_after_pulse": after})
+                   {"topic": topic, "value": self._value_text(value), "received_after_pulse": after})
         self.get_logger().warning(f"rejected {topic}: {reason}")
 
     # --------------------------------------------------------------- inputs
@@ -283,7 +285,8 @@ class LinacSim(Node):
             self._reject(topic, str(exc), shown, self.control.frozen, level)
             return
         self._diag(DiagnosticStatus.OK, f"{NODE_NAME}/input", f"accepted, effective at pulse {ch.effective}",
-                   {"topic": topic, "received_after_pulse": ch.received_after, "effective_pulse": ch.effective})
+                   {"topic": topic, "value": self._value_text(ch.value), "received_after_pulse": ch.received_after,
+                    "effective_pulse": ch.effective})
 
     # ---------------------------------------------------------------- pulses
     def _publish_readback(self) -> None:

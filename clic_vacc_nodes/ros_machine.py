@@ -46,6 +46,7 @@ import dataclasses
 import json
 import threading
 import time
+from collections import Counter
 from typing import Callable
 
 import numpy as np
@@ -57,8 +58,8 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from std_msgs.msg import Float64, Float64MultiArray, String
 
 from clic_vacc.config import parse_machine_document
-from clic_vacc.control import (DUPLICATE_NODE, SECOND_PUBLISHER, ForeignChange, PulseMatcher, WaitTimer,
-                               layout_limits)
+from clic_vacc.control import (DUPLICATE_NODE, FOREIGN_CONDITION, FOREIGN_CORRECTOR, SECOND_PUBLISHER, ForeignChange,
+                               PulseMatcher, WaitTimer, layout_limits)
 from clic_vacc.interface import Acquisition, DesignModel, MachineInterface, MachineState, average_readings
 from clic_vacc.settings import (SettingError, check_energy_offset, check_kicks, check_population,
                                 check_quad_scaling)
@@ -110,6 +111,7 @@ class RosMachine(MachineInterface):
         self._config_text: str | None = None
         self.matcher = PulseMatcher(max_buffered=MAX_BUFFERED_PULSES)
         self._connected = False
+        self._connect_pulse = 0
         self._machine_node: tuple[str, str] | None = None  # (name, namespace) of the BPM publisher
         self._last_msg_t = time.monotonic()
         self._rejections: list[tuple[float, str, str]] = []  # (monotonic time, topic, reason)
@@ -117,6 +119,8 @@ class RosMachine(MachineInterface):
         self._acquired = 0
         self._requests = 0  # applied requests (setpoint or condition changes)
         self._pending = None  # confirmation of a request a stop interrupted (finish_pending)
+        self._sent: Counter[str] = Counter()  # requests published, per topic
+        self._accepted: Counter[str] = Counter()  # requests the machine accepted after we connected, per topic
 
         t = {k: cv.node_topic(k) for k in (cv.TOPIC_SETPOINT_X, cv.TOPIC_SETPOINT_Y, cv.TOPIC_POPULATION,
                                              cv.TOPIC_ENERGY_OFFSET, cv.TOPIC_ENERGY_OFFSET_MODE,
@@ -124,6 +128,11 @@ class RosMachine(MachineInterface):
                                              cv.TOPIC_MACHINE_CONFIG, cv.TOPIC_READBACK, cv.TOPIC_BPM_X,
                                              cv.TOPIC_BPM_Y, cv.TOPIC_DIAGNOSTICS)}
         self.topics = {k: node.resolve_topic_name(v) for k, v in t.items()}
+        # request topics: an acceptance on them we did not cause is a foreign change of this kind
+        self._foreign_kind = {self.topics[k]: FOREIGN_CORRECTOR for k in (cv.TOPIC_SETPOINT_X, cv.TOPIC_SETPOINT_Y)}
+        self._foreign_kind[node.resolve_topic_name(cv.node_topic(cv.TOPIC_SETPOINT_NAMED))] = FOREIGN_CORRECTOR
+        self._foreign_kind.update({self.topics[k]: FOREIGN_CONDITION for k in (
+            cv.TOPIC_POPULATION, cv.TOPIC_ENERGY_OFFSET, cv.TOPIC_ENERGY_OFFSET_MODE, cv.TOPIC_QUAD_SCALING)})
         self.pub_x = node.create_publisher(Float64MultiArray, t[cv.TOPIC_SETPOINT_X], cv.COMMAND_QOS)
         self.pub_y = node.create_publisher(Float64MultiArray, t[cv.TOPIC_SETPOINT_Y], cv.COMMAND_QOS)
         self.pub_pop = node.create_publisher(Float64, t[cv.TOPIC_POPULATION], cv.COMMAND_QOS)
@@ -192,6 +201,7 @@ class RosMachine(MachineInterface):
             self._effective = m.newest
             m.clear_foreign()  # what came before we knew the state is history, not a change under us
             m.settle(self._target, m.newest, kicks=(x, y))
+            self._connect_pulse = m.newest
             self._connected = True
         self._check_graph()
         if m.foreign is not None:
@@ -246,11 +256,29 @@ class RosMachine(MachineInterface):
             self._cond.notify_all()
 
     def _on_diag(self, msg: DiagnosticArray):
+        """The machine's rejections (for the waits) and its acceptances: one
+        more request accepted on a topic than we sent there is someone
+        else's, even if ours overrides it before any pulse shows it."""
         now = time.monotonic()
         for st in msg.status:
-            if st.level < DiagnosticStatus.ERROR or not st.name.startswith("linac_sim"):
+            if not st.name.startswith("linac_sim"):
                 continue
             kv = {v.key: v.value for v in st.values}
+            topic = kv.get("topic", "")
+            if st.level == DiagnosticStatus.OK and topic in self._foreign_kind:
+                with self._cond:
+                    if not self._connected or int(kv.get("received_after_pulse", -1)) < self._connect_pulse:
+                        continue  # before our time
+                    self._accepted[topic] += 1
+                    if self._accepted[topic] > self._sent[topic]:
+                        self.matcher.report(self._foreign_kind[topic], (
+                            f"a request on {topic} that we did not send ({kv.get('value', '?')}) was accepted by the "
+                            f"machine, effective at pulse {kv.get('effective_pulse', '?')}: someone else is changing "
+                            f"the machine ({self._foreign_kind[topic]})"))
+                    self._cond.notify_all()
+                continue
+            if st.level < DiagnosticStatus.ERROR:
+                continue
             with self._cond:
                 self._rejections.append((now, kv.get("topic", ""), st.message))
                 del self._rejections[:-100]
@@ -376,12 +404,17 @@ class RosMachine(MachineInterface):
         since = time.monotonic()
         topics = []
         if "x" in want:
-            self.pub_x.publish(cv.float_multi_array(want["x"], "corrector"))
-            topics.append(self.topics[cv.TOPIC_SETPOINT_X])
+            topics.append(self._request(self.pub_x, cv.float_multi_array(want["x"], "corrector")))
         if "y" in want:
-            self.pub_y.publish(cv.float_multi_array(want["y"], "corrector"))
-            topics.append(self.topics[cv.TOPIC_SETPOINT_Y])
+            topics.append(self._request(self.pub_y, cv.float_multi_array(want["y"], "corrector")))
         self._confirm(self._confirm_correctors, rev0, want, since, tuple(topics))
+
+    def _request(self, pub, msg) -> str:
+        """Publish one request, counted first (see `_on_diag`); -> its topic."""
+        with self._cond:
+            self._sent[pub.topic_name] += 1
+        pub.publish(msg)
+        return pub.topic_name
 
     def _confirm(self, confirm, *args) -> None:
         """Wait for a published request to take effect; if a stop interrupts
@@ -441,17 +474,13 @@ class RosMachine(MachineInterface):
         since = time.monotonic()
         topics = []
         if pop != t.bunch_population:
-            self.pub_pop.publish(Float64(data=pop))
-            topics.append(self.topics[cv.TOPIC_POPULATION])
+            topics.append(self._request(self.pub_pop, Float64(data=pop)))
         if mode != t.energy_offset_mode:
-            self.pub_mode.publish(String(data=mode))
-            topics.append(self.topics[cv.TOPIC_ENERGY_OFFSET_MODE])
+            topics.append(self._request(self.pub_mode, String(data=mode)))
         if delta != t.energy_offset:
-            self.pub_delta.publish(Float64(data=delta))
-            topics.append(self.topics[cv.TOPIC_ENERGY_OFFSET])
+            topics.append(self._request(self.pub_delta, Float64(data=delta)))
         if (sf, sd) != (t.quad_scale_f, t.quad_scale_d):
-            self.pub_quad.publish(cv.float_multi_array([sf, sd], "scale_f+scale_d"))
-            topics.append(self.topics[cv.TOPIC_QUAD_SCALING])
+            topics.append(self._request(self.pub_quad, cv.float_multi_array([sf, sd], "scale_f+scale_d")))
         self._confirm(self._confirm_condition, target, before, since, tuple(topics))
 
     def _confirm_condition(self, target: MachineState, before: int, since: float, topics: tuple[str, ...]) -> None:

@@ -664,7 +664,11 @@ def test_dw_corrector_stops_on_a_foreign_condition_change(machine_run, layout):
     try:
         assert rc == 5, log
         assert detected_after < 5.0, (detected_after, log)  # found, not timed out (timeout_s 10)
-        cause = "bunch population changed to 5000000000.0 particles at pulse"
+        # named from the machine's acceptance of a request we did not send (found even when our
+        # next request overrides it before a pulse shows it), or from the first pulse tagged with it
+        causes = ("a request on /clic/beam/bunch_population that we did not send (5000000000.0) was accepted",
+                  "bunch population changed to 5000000000.0 particles at pulse")
+        cause = next((c for c in causes if c in log), causes)
         assert cause in log and "Traceback" not in log, log
         s = json.loads(lis.wait_for(lambda: lis.latest(cv.TOPIC_SUMMARY), 10, "summary").data)
         assert s["status"] == "foreign_change" and s["foreign_change"] == "condition changed", s
@@ -709,8 +713,9 @@ def test_ros_machine_names_foreign_correctors_second_publisher_and_node_name(mac
         with pytest.raises(ForeignChange) as info:
             rm.acquire(1000)
         assert info.value.kind == FOREIGN_CORRECTOR and "kicks not ours" in info.value.cause, info.value.cause
-        lis.pubs["y"].publish(cv.float_multi_array(y0))
-        _wait_readback_rev(lis, rev0 + 2)
+        lis.pubs["y"].publish(cv.float_multi_array(y0))  # may share a pulse (one revision) with y
+        lis.wait_for(lambda: (lambda r: r[0] > rev0 and np.array_equal(r[3], y0))(
+            cv.decode_readback(lis.latest(cv.TOPIC_READBACK))), 10, "the kicks restored")
 
         def replay_like(ctx):
             node = rclpy.create_node("replay_like", context=ctx)
