@@ -221,7 +221,7 @@ class DwCorrector:
 
     def _heartbeat(self, done: threading.Event) -> None:
         """A line at least every HEARTBEAT_S while the correction runs."""
-        while not done.wait(1.0):
+        while not done.wait(min(1.0, HEARTBEAT_S / 5)):
             if self.iface is None or time.monotonic() - self._last_log < HEARTBEAT_S:
                 continue
             w = self.windows[-1]["window"] + 2 if self.windows else 1

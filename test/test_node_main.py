@@ -76,3 +76,33 @@ def test_private_domain_leases_unless_the_caller_chose(monkeypatch):
             assert other != leased  # held while the block runs
     with private_domain(dict(os.environ, ROS_DOMAIN_ID="42")) as env:
         assert env["ROS_DOMAIN_ID"] == "42"
+
+
+def test_dw_corrector_heartbeat_logs_counts_and_the_missed_pulse_rate(monkeypatch):
+    """Between window iterations dw_corrector logs at least every HEARTBEAT_S:
+    the window it works on, pulses used/elapsed/discarded/missed and the
+    missed-pulse rate (the first 7-20 s of a full-linac run were silent)."""
+    import threading
+    import time
+    from types import SimpleNamespace
+
+    from clic_vacc_nodes import dw_corrector as dw
+
+    lines = []
+    node = SimpleNamespace(get_logger=lambda: SimpleNamespace(info=lines.append))
+    monkeypatch.setattr(dw, "HEARTBEAT_S", 0.2)
+    c = dw.DwCorrector.__new__(dw.DwCorrector)  # no ROS: only the logging parts
+    c.node, c.windows, c.n_windows, c._last_log = node, [], 4, time.monotonic()
+    c.iface = SimpleNamespace(pulses_used=lambda: 120, pulses_elapsed=lambda: 300, discarded=0,
+                              missed=lambda: (15, 0.05))
+    done = threading.Event()
+    t = threading.Thread(target=c._heartbeat, args=(done,))
+    t.start()
+    deadline = time.monotonic() + 5.0
+    while len(lines) < 2 and time.monotonic() < deadline:
+        time.sleep(0.05)
+    done.set()
+    t.join(2.0)
+    assert len(lines) >= 2, lines
+    assert lines[0] == ("working on window 1/4: 120 pulses used, 300 elapsed, 0 discarded, "
+                        "15 missed (5.00 % missed-pulse rate)")

@@ -204,6 +204,11 @@ def reset_machine(run: dict) -> None:
 
 def test_dw_over_ros_reduces_emittance_growth(noisy_run, machine_yaml):
     s = noisy_run["summary"]
+    log = noisy_run["log"]
+    for phase in ("starting: reading parameters", "waiting for the machine", "connected to the machine /linac_sim",
+                  "correcting: DW, measured responses", "window 1/", "done: "):
+        assert phase in log, (phase, log[-3000:])
+    assert "missed-pulse rate)" in log and s["pulses_missed"] >= 0 and 0 <= s["missed_pulse_rate"] < 1
     assert s["status"] == "done" and s["stopped"] is False
     assert s["method"] == "DW" and s["response"] == "measured"
     prog = noisy_run["progress"]
@@ -369,6 +374,8 @@ def test_dw_corrector_times_out_without_machine(tmp_path, repo_root):
             dw.log_file.close()
             assert rc == 3, log
             assert "timed out" in log and "Traceback" not in log, log
+            # its phases are logged from the start, not only the outcome
+            assert "starting: reading parameters" in log and "waiting for the machine: /clic/layout" in log, log
             errors = lis.wait_for(lambda: [st.message for a in lis.snapshot(cv.TOPIC_DIAGNOSTICS)
                                            for st in a.status if st.level == DiagnosticStatus.ERROR],
                                   10, f"an ERROR on /diagnostics (got {lis.snapshot(cv.TOPIC_DIAGNOSTICS)}, "
