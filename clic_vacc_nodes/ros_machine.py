@@ -315,9 +315,9 @@ class RosMachine(MachineInterface):
                     self.matcher.report(DUPLICATE_NODE, f"{n} nodes named {name} in the graph: a second machine "
                                                         f"(or a restart) under the same name")
 
-    def _wait(self, ready: Callable[[], bool], what: str, since: float | None = None,
-              topics: tuple[str, ...] = (), progress: Callable[[], int] | None = None) -> None:
-        """Block until ready() (called under the lock).
+    def _wait(self, ready: Callable[[], object], what: str, since: float | None = None,
+              topics: tuple[str, ...] = (), progress: Callable[[], int] | None = None):
+        """Block until ready() (called under the lock) is true; -> its value.
 
         SettingError if the machine reports a rejection of one of `topics`
         after `since`; ForeignChange as soon as the matcher or the graph
@@ -346,8 +346,9 @@ class RosMachine(MachineInterface):
                 for t, topic, reason in self._rejections if topics else ():
                     if t >= since and topic in topics:
                         raise SettingError(f"machine rejected {topic}: {reason}")
-                if ready():
-                    return
+                value = ready()
+                if value:
+                    return value
                 now = time.monotonic()
                 silent = now - self._last_msg_t
                 if self._connected and silent >= self.timeout_s:
@@ -436,16 +437,8 @@ class RosMachine(MachineInterface):
 
     def _confirm_correctors(self, rev0: int, want: dict, since: float, topics: tuple[str, ...]) -> None:
         m = self.matcher
-        echo: list[tuple[int, int]] = []
-
-        def echoed():
-            r = m.echoed(rev0, want)
-            if r is not None:
-                echo.append(r)
-            return r is not None
-
-        self._wait(echoed, f"the readback to echo the corrector setpoint (revision > {rev0})", since, topics)
-        rev, at = echo[-1]
+        rev, at = self._wait(lambda: m.echoed(rev0, want),
+                             f"the readback to echo the corrector setpoint (revision > {rev0})", since, topics)
         with self._cond:
             _, _, kx, ky = m.readback
             self._revision, self._effective = rev, at
@@ -485,18 +478,11 @@ class RosMachine(MachineInterface):
 
     def _confirm_condition(self, target: MachineState, before: int, since: float, topics: tuple[str, ...]) -> None:
         m = self.matcher
-        found: list[int] = []
-
-        def tagged():
-            pid = m.first_tagged(target, before)
-            if pid is not None:
-                found.append(pid)
-            return pid is not None
-
-        self._wait(tagged, f"BPM readings tagged with {target}", since, topics)
+        first = self._wait(lambda: m.first_tagged(target, before), f"BPM readings tagged with {target}", since,
+                           topics)
         with self._cond:
-            self._target, self._effective = target, found[-1]
-            m.settle(target, found[-1])
+            self._target, self._effective = target, first
+            m.settle(target, first)
 
     def state(self) -> MachineState:
         return self._target
