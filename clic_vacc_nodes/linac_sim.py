@@ -21,9 +21,12 @@ contract is msg_docs/topics.md. In short:
   unknown names) with the reason on /diagnostics, keeping its last good
   state, and keeps running;
 * refuses to share its topics: at start it exits (status 3) if another node
-  publishes on its BPM topics or another node has its name; a second
-  machine runs under another namespace (``--ros-args -r __ns:=/m2``: its
-  topics are then /m2/clic/...). A publisher that appears later is
+  publishes on its BPM topics or another node has its name (it watches the
+  graph for ``startup_check_s`` before publishing, and, as discovery can be
+  slower, gives up within LATE_REFUSAL_S if an older machine's status shows
+  the same topics); a
+  second machine runs under another namespace (``--ros-args -r __ns:=/m2``:
+  its topics are then /m2/clic/...). A publisher that appears later is
   reported as an ERROR on /diagnostics every second.
 
 Threads: the executor (main thread) runs the subscription callbacks, which
@@ -68,6 +71,12 @@ LINGER_S = 0.5  # after max_pulses: keep serving so reliable messages get out
 # on localhost took 0 to 2.7 s here (a missed initial announcement waits for
 # the next one).
 STARTUP_CHECK_S = 3.0
+# Discovery can be slower than that under load (seen: > 3 s at a load average
+# of 8-10 on 2 cores). For its first LATE_REFUSAL_S a machine also listens to
+# the other machines' status (it carries their start time and BPM topic): the
+# younger of two machines on the same topics gives up (exit 3); the older one
+# keeps running and reports the shared topics.
+LATE_REFUSAL_S = 10.0
 EXIT_TOPICS_TAKEN = 3
 MACHINE_TOPICS = (cv.TOPIC_MACHINE_CONFIG, cv.TOPIC_LAYOUT, cv.TOPIC_BPM_X, cv.TOPIC_BPM_Y, cv.TOPIC_READBACK,
                   cv.TOPIC_TRUTH_EMITTANCE, cv.TOPIC_TRUTH_PROFILE, cv.TOPIC_SETPOINT_X, cv.TOPIC_SETPOINT_Y,
@@ -172,6 +181,9 @@ class LinacSim(Node):
         self._last_status_pulse = 0
         self._last_status_missed = 0
         self._shared_reported = ""
+        self.refused = ""  # why it stopped: an older machine found on its topics just after the start
+        self._t_start = time.monotonic()
+        self._started_ns = self.get_clock().now().nanoseconds
 
         # publishers
         def pub(msg_type, topic, qos):
@@ -200,6 +212,9 @@ class LinacSim(Node):
         sub(Float64, cv.TOPIC_ENERGY_OFFSET, lambda m: ("energy_offset", float(m.data)))
         sub(String, cv.TOPIC_ENERGY_OFFSET_MODE, lambda m: ("energy_offset_mode", m.data))
         sub(Float64MultiArray, cv.TOPIC_QUAD_SCALING, lambda m: ("quad_scaling", cv.from_float_array(m.data)))
+
+        self._status_sub = self.create_subscription(DiagnosticArray, cv.TOPIC_DIAGNOSTICS, self._on_status,
+                                                    cv.DIAGNOSTICS_QOS)
 
         self.pub_config.publish(String(data=self.config_text))
         self.pub_layout.publish(String(data=cv.layout_json(self.layout, self.latency)))
@@ -241,8 +256,28 @@ class LinacSim(Node):
                 return ""
             time.sleep(0.05)
 
+    def _on_status(self, msg: DiagnosticArray) -> None:
+        """Another machine's status on our BPM topic, started before us: we are
+        the newcomer whose start-up check discovery outran; give the topics back."""
+        if time.monotonic() - self._t_start > LATE_REFUSAL_S:
+            self.destroy_subscription(self._status_sub)  # in the executor thread: safe
+            return
+        for st in msg.status:
+            if st.name != f"{NODE_NAME}/machine" or st.message != "running":
+                continue
+            kv = {v.key: v.value for v in st.values}
+            try:
+                theirs = int(kv.get("started_at_ns", ""))
+            except ValueError:
+                continue
+            if kv.get("bpm_topic") == self.bpm_topics[0] and theirs < self._started_ns and not self.refused:
+                self.refused = (f"a machine started {(self._started_ns - theirs) * 1e-9:.1f} s before this one "
+                                f"publishes on {self.bpm_topics[0]} ({self._others(own_publishers=1)})")
+                self._stop.set()
+
     # ------------------------------------------------------------ lifecycle
     def start(self) -> None:
+        self._t_start = time.monotonic()
         self._thread = threading.Thread(target=self._run, name="linac_sim_pulses", daemon=True)
         self._thread.start()
 
@@ -336,7 +371,8 @@ class LinacSim(Node):
             "energy_offset_mode": s.energy_offset_mode, "rf_scale": s.rf_scale,
             "quad_scale_f": s.quad_scale_f, "quad_scale_d": s.quad_scale_d, "latency_pulses": self.latency,
             "pending_changes": c.pending(), "accepted_total": c.accepted, "rejected_total": c.rejected,
-            "models_pending": self.machine.conditions.pending()})
+            "models_pending": self.machine.conditions.pending(), "started_at_ns": self._started_ns,
+            "bpm_topic": self.bpm_topics[0]})
         if missed:
             self.get_logger().warning(
                 f"missed {missed} pulse slots in the last {dt:.1f} s: {rate:.1f} Hz of {self.rate_hz:g} Hz "
@@ -409,6 +445,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         session.on_close(node.stop)  # first: no pulses while the log closes
         node.start()
         session.spin(until=node.done.is_set)
+        if node.refused:
+            raise NodeExit(f"refusing to go on: {node.refused}. Stop the other machine, or run this one under "
+                           f"another namespace (--ros-args -r __ns:=/other)", EXIT_TOPICS_TAKEN)
         if node.done.is_set():
             deadline = time.monotonic() + LINGER_S
             session.spin(until=lambda: time.monotonic() >= deadline, period_s=0.05)

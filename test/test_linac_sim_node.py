@@ -613,25 +613,36 @@ def test_parameters_outside_their_ranges_are_refused(machine_run, tmp_path):
 
 def test_a_second_machine_is_refused_one_under_another_namespace_runs(machine_run):
     """Two machines in one domain: one on the same topics exits 3 with the
-    reason; one under /m2 runs beside it (its topics are /m2/clic/...)."""
+    reason (also one that looked at the graph only once at start and missed
+    the first machine: it gives up on the first machine's status); one under
+    /m2 runs beside them (its topics are /m2/clic/...)."""
     lis, tmp = machine_run["listener"], machine_run["tmp"]
     env = ros_helpers.base_env() | {"ROS_DOMAIN_ID": str(machine_run["domain_id"]),
                                     "ROS_LOG_DIR": str(tmp / "ros_log")}
     params = dict(machine=str(machine_run["machine_yaml"]), rate_hz=20.0)  # the default startup_check_s
     same = start_process(node_command("linac_sim", params), env, tmp, "second_same.log")
+    # one look at start only: it may miss the first machine, and then gives up on its status
+    late = start_process(node_command("linac_sim", params | {"startup_check_s": 0.0}), env, tmp, "second_late.log")
     other = start_process(node_command("linac_sim", params) + ["-r", "__ns:=/m2"], env, tmp, "second_m2.log")
     try:
         lis.subscribe("/m2/clic/bpm/y", Float64MultiArray, cv.STREAM_SUB_QOS)
         lis.wait_for(lambda: lis.latest("/m2/clic/bpm/y"), 60, "pulses of the machine under /m2")
         assert same.wait(60) == 3
         log = same.log_path.read_text()
-        assert "refusing to start" in log and "other publisher(s) on /clic/bpm/x (nodes ['/linac_sim'])" in log, log
+        # before publishing anything, or (discovery slower than startup_check_s) once the older
+        # machine's status shows the same topics
+        assert "other publisher(s) on /clic/bpm/x (nodes ['/linac_sim'])" in log if "refusing to start" in log \
+            else "refusing to go on: a machine started" in log and "publishes on /clic/bpm/x" in log, log
         assert "Traceback" not in log
+        assert late.wait(60) == 3, late.log_path.read_text()
+        log = late.log_path.read_text()
+        assert "refusing to" in log and "/clic/bpm/x" in log and "Traceback" not in log, log
         assert other.poll() is None
         shared = [st.message for st, _ in _diag_statuses(lis, "linac_sim/machine", DiagnosticStatus.ERROR)]
-        assert not shared, shared  # different topics: nobody shares
+        assert not any("/m2/" in m for m in shared), shared  # different topics: nobody shares them
     finally:
         stop_process(same)
+        stop_process(late)
         assert stop_process(other) == 0, other.log_path.read_text()
     assert "Traceback" not in other.log_path.read_text()
 
