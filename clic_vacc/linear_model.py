@@ -28,6 +28,8 @@ model is ready, `linear(c, wait=False)` returns None and the caller tracks.
 """
 from __future__ import annotations
 
+import contextlib
+import os
 import threading
 from collections import OrderedDict
 from dataclasses import dataclass, field
@@ -221,6 +223,9 @@ class ConditionCache:
             self._wake.notify()
 
     def _work(self) -> None:
+        # the pulse loop first: builds take the CPU that is left (Linux: a thread's nice)
+        with contextlib.suppress(AttributeError, OSError):
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 10)
         while True:
             with self._lock:
                 while not self._wanted and not self._closed:

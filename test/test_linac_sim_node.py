@@ -782,13 +782,13 @@ def test_flood_of_new_conditions_never_stalls_the_pulse_loop(tmp_path):
         lis.wait_subscribers(pub)
         lis.wait_for(lambda: _diag_statuses(lis, "linac_sim/machine"), 10, "the first status")
         rss0 = _rss_kb(proc.pid)
-        first = _last_frame(lis).pulse_id
-        t0 = time.monotonic()
+        t0, t0_wall = time.monotonic(), time.time()
         populations = [nominal * (0.5 + 0.005 * i) for i in range(100)]
         for i, p in enumerate(populations):
             pub.publish(Float64(data=p))
             time.sleep(max(0.0, t0 + 0.05 * (i + 1) - time.monotonic()))  # pacing: 20 per second
         flood_s = time.monotonic() - t0
+        t1_wall = t0_wall + flood_s
         lis.wait_for(lambda: _last_frame(lis).state.bunch_population == populations[-1], 10, "the last condition")
         n_status = len(_diag_statuses(lis, "linac_sim/machine"))
         lis.wait_for(lambda: len(_diag_statuses(lis, "linac_sim/machine")) > n_status, 5, "one more status")
@@ -798,7 +798,7 @@ def test_flood_of_new_conditions_never_stalls_the_pulse_loop(tmp_path):
         stamps = [a.header.stamp.sec + 1e-9 * a.header.stamp.nanosec for a in lis.snapshot(cv.TOPIC_DIAGNOSTICS)
                   for st in a.status if st.name == "linac_sim/machine" and st.message == "running"]
     gaps = np.diff(stamps)
-    pulses = [f.pulse_id for f in frames if f.pulse_id > first]
+    pulses = [f.pulse_id for f in frames if t0_wall <= f.stamp_ns * 1e-9 <= t1_wall]  # during the flood
     seen = {f.state.bunch_population for f in frames} & set(populations)
     pending = max(int(kv["models_pending"]) for _, kv in statuses)
     print(f"\nflood {flood_s:.1f} s: status gaps max {gaps.max():.3f} s, {len(pulses)} pulses "
