@@ -89,7 +89,6 @@ BPM_DIM_LABEL = "state+bpm"
 
 # Readback: [corrector_revision, applied_at_pulse_id, x_0..x_{m-1}, y_0..y_{m-1}]
 READBACK_HEADER = ("corrector_revision", "applied_at_pulse_id")
-PLANES = ("x", "y")
 
 
 def to_float_array(values) -> array.array:
