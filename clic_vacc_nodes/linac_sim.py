@@ -242,15 +242,17 @@ class LinacSim(Node):
 
     def _wait_for_others(self, deadline: float) -> str:
         """Poll the graph until deadline (discovery takes a moment) for another
-        machine; once one is seen, up to 1 s more for its node name (a
-        publisher is often known before the node that owns it)."""
+        machine; once one is seen, up to 1 s more for the whole picture (a
+        publisher is often known before the node that owns it, or the other
+        way round)."""
         named_by = None
         while True:
             others = self._others(own_publishers=0)
             now = time.monotonic()
             if others and named_by is None:
                 named_by = now + 1.0
-            if others and ("_NODE_NAME_UNKNOWN_" not in others or now >= named_by):
+            whole = "publisher" in others and "_NODE_NAME_UNKNOWN_" not in others
+            if others and (whole or now >= named_by):
                 return others
             if not others and now >= deadline:
                 return ""

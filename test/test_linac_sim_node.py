@@ -631,7 +631,8 @@ def test_a_second_machine_is_refused_one_under_another_namespace_runs(machine_ru
         log = same.log_path.read_text()
         # before publishing anything, or (discovery slower than startup_check_s) once the older
         # machine's status shows the same topics
-        assert "other publisher(s) on /clic/bpm/x (nodes ['/linac_sim'])" in log if "refusing to start" in log \
+        assert ("other publisher(s) on /clic/bpm/x (nodes ['/linac_sim'])" in log
+                or "other node(s) named /linac_sim in the graph" in log) if "refusing to start" in log \
             else "refusing to go on: a machine started" in log and "publishes on /clic/bpm/x" in log, log
         assert "Traceback" not in log
         assert late.wait(60) == 3, late.log_path.read_text()
