@@ -71,6 +71,7 @@ DEFAULT_TIMEOUT_S = 10.0
 MAX_BUFFERED_PULSES = 512  # per plane; older unused pulses are dropped
 WAIT_POLL_S = 0.1  # longest sleep of a wait: how soon a stop request is seen
 GRAPH_CHECK_S = 1.0  # how often a wait looks at the ROS graph for a second machine
+SILENT_S = 2.5  # no message this long: not running (it republishes its readback every 1 s)
 
 
 class MachineTimeout(TimeoutError):
@@ -351,10 +352,13 @@ class RosMachine(MachineInterface):
                     return value
                 now = time.monotonic()
                 silent = now - self._last_msg_t
-                if self._connected and silent >= self.timeout_s:
+                expired = timer.expired(now, progress() if progress else None)
+                # lost: silent for timeout_s, or silent when the wait times out (a running
+                # machine republishes its readback every second, so it is not running)
+                if self._connected and (silent >= self.timeout_s or (expired and silent >= SILENT_S)):
                     error = MachineLost(f"machine lost: no message from it for {silent:.1f} s (last pulse id "
                                         f"{m.newest}) while waiting for {what}")
-                elif timer.expired(now, progress() if progress else None):
+                elif expired:
                     if not self._connected:
                         why = (f"the machine has been silent for {silent:.1f} s" if silent >= self.timeout_s
                                else "the machine sent part of it only")

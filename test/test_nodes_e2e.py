@@ -347,7 +347,7 @@ def test_dw_corrector_machine_lost(tmp_path, machine_yaml):
                   if st.level == DiagnosticStatus.ERROR]
     assert out["rc"] == 4, out["log"][-3000:]
     assert out["summary"]["status"] == "machine_lost" and "machine lost" in out["summary"]["error"]
-    assert any("machine lost: no message from it for 5." in e for e in errors), errors
+    assert any("machine lost: no message from it for" in e for e in errors), errors
     assert "Traceback" not in out["log"]
 
 
