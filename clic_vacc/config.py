@@ -84,6 +84,7 @@ class MachineConfig:
     bpm_offset_rms: float = _param("m", "nonneg")
     bpm_resolution: float = _param("m", "nonneg")
     corrector_limit: float = _param("rad", "positive")
+    corrector_follows_quadrupole: bool = _param("1", "bool")
     # model switches
     transverse_wake: bool = _param("1", "bool")
     longitudinal_wake: bool = _param("1", "bool")

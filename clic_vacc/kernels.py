@@ -20,7 +20,8 @@ matrices sigx, sigy [(n_macro, 3): s11 m^2, s12 m rad, s22 rad^2], weight
 Element maps (thin-lens quadrupole, split-step structure piece):
   drift L:      u += L u', beam matrix drifted;
   quadrupole:   y' += (k1l E_design / E)(y - y_quad) in y (focusing sign in x),
-                plus the corrector kick theta E_design / E;
+                plus the corrector kick theta E_design / E (times the chain
+                scale where the steering follows the quadrupole);
   structure:    (the drift to its centre comes before) energy gain of the
                 slice, (f rf_gain - beam_loss) * length; y' *= E_old / E_new
                 (adiabatic damping); transverse wake kick
@@ -70,6 +71,8 @@ class Longitudinal(NamedTuple):
     """Kernel inputs fixed by the longitudinal condition.
 
     quad_strength[q] = k1l * E_design * chain scale [eV/m];
+    kick_scale[q]: factor on corrector q's kick (its chain scale where the
+    steering follows the quadrupole, e.g. a quadrupole mover; else 1);
     struct_factor[k]: RF amplitude factor of structure k (gradient scaling);
     rf_gain[i], beam_loss[i]: energy gain of slice i per metre of structure
     from RF and its loss to the longitudinal wake [eV/m]; a piece of length
@@ -80,6 +83,7 @@ class Longitudinal(NamedTuple):
     """
 
     quad_strength: np.ndarray
+    kick_scale: np.ndarray
     struct_factor: np.ndarray
     rf_gain: np.ndarray
     beam_loss: np.ndarray
@@ -185,7 +189,7 @@ def track(lat, err, lon, kicks, b, out, opt, quad_energy_snap):
     # numba reference-counts array arguments on every call.)
     atype, apre, aidx, alen = lat.action_type, lat.action_pre, lat.action_index, lat.action_length
     energy, x, xp, y, yp, sigx, sigy, weight = b
-    quad_strength, struct_factor, rf_gain, beam_loss, wake, mslice, n_slices = lon
+    quad_strength, kick_scale, struct_factor, rf_gain, beam_loss, wake, mslice, n_slices = lon
     aperture, ts = opt.aperture, opt.track_sigma
     n_macro = energy.size
     sy = np.zeros(n_slices)
@@ -238,8 +242,8 @@ def track(lat, err, lon, kicks, b, out, opt, quad_energy_snap):
             elif t == QUADRUPOLE:
                 inv_e = 1.0 / energy[m]
                 kk = quad_strength[k] * inv_e
-                xp[m] += -kk * (x[m] - err.quad_dx[k]) + kicks.x[k] * inv_e
-                yp[m] += kk * (y[m] - err.quad_dy[k]) + kicks.y[k] * inv_e
+                xp[m] += -kk * (x[m] - err.quad_dx[k]) + kicks.x[k] * kick_scale[k] * inv_e
+                yp[m] += kk * (y[m] - err.quad_dy[k]) + kicks.y[k] * kick_scale[k] * inv_e
                 if ts:
                     # thin lens: x focused by +kk, y by -kk
                     sigx[m, 2] += -2.0 * kk * sigx[m, 1] + kk * kk * sigx[m, 0]

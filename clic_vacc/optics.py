@@ -38,10 +38,22 @@ class DesignOptics:
     quad_beta_y: np.ndarray
 
 
+def chain_scale(lat: Lattice, scale_f: float = 1.0, scale_d: float = 1.0) -> np.ndarray:
+    """The chain scaling of every quadrupole [1]."""
+    return np.where(lat.quad_chain == F_CHAIN, scale_f, scale_d)
+
+
 def chain_strengths(lat: Lattice, scale_f: float = 1.0, scale_d: float = 1.0) -> np.ndarray:
     """k1l * E_design * chain scale [eV/m] of every quadrupole (the kernel's quad_strength)."""
-    chain = np.where(lat.quad_chain == F_CHAIN, scale_f, scale_d)
-    return lat.quad_k1l * lat.quad_energy * chain
+    return lat.quad_k1l * lat.quad_energy * chain_scale(lat, scale_f, scale_d)
+
+
+def kick_scales(lat: Lattice, cfg: MachineConfig, scale_f: float = 1.0, scale_d: float = 1.0) -> np.ndarray:
+    """Factor on every corrector's kick under a chain scaling: the chain scale where
+    the steering follows its quadrupole (cfg.corrector_follows_quadrupole), else 1."""
+    if cfg.corrector_follows_quadrupole:
+        return chain_scale(lat, scale_f, scale_d)
+    return np.ones(lat.n_quads)
 
 
 def design_optics(lat: Lattice, cfg: MachineConfig) -> DesignOptics:
@@ -97,7 +109,7 @@ def design_response(lat: Lattice, cfg: MachineConfig, energy_offset: float = 0.0
     else:  # constant relative offset all along
         e0 = e0 * (1.0 + energy_offset)
         factor[:] = 1.0 + energy_offset
-    lon = kernels.Longitudinal(chain_strengths(lat, scale_f, scale_d), factor,
+    lon = kernels.Longitudinal(chain_strengths(lat, scale_f, scale_d), kick_scales(lat, cfg, scale_f, scale_d), factor,
                                np.array([lat.design_gain / cfg.structure_length]), np.zeros(1),
                                np.zeros((1, 1)), np.zeros(1, dtype=np.int64), 1)
     # energy of the design particle at each quadrupole

@@ -16,7 +16,7 @@ from .config import MachineConfig
 from .constants import ELECTRON_REST_ENERGY
 from .errors import Misalignment
 from .lattice import Lattice, beam_loss_per_metre, rf_gain_per_metre
-from .optics import chain_strengths
+from .optics import chain_strengths, kick_scales
 from .settings import Condition
 from .wakes import transverse_wake_matrix
 
@@ -58,7 +58,8 @@ class Tracker:
             wake = self._wake_unit * c.population
         else:
             wake = np.zeros((b.n_slices, b.n_slices))
-        lon = kernels.Longitudinal(chain_strengths(lat, c.scale_f, c.scale_d), factor, rf, loss, wake,
+        lon = kernels.Longitudinal(chain_strengths(lat, c.scale_f, c.scale_d),
+                                   kick_scales(lat, cfg, c.scale_f, c.scale_d), factor, rf, loss, wake,
                                    self.mslice, b.n_slices)
         return lon, e0
 

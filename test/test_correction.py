@@ -38,11 +38,12 @@ def growth(e, e0):
 
 # stated factors: median (3 seeds) growth reduction against the uncorrected machine.
 # Measured with the default settings on the seed-calibrated machine A (constant 9.5 m
-# cells, 2.6 mm iris; 40 GeV here): one-to-one 335, DFS 1917, DFS-quad 895, WFS 598,
-# DF+WF 743, MW 53590, MW+DF 14160, DW 224149; the bounds keep a margin of 2-4 for
-# noise. Methods that see the wakefield (charge change) must do far better.
+# cells, 2.6 mm iris, steering that follows the quadrupoles; 40 GeV here): one-to-one
+# 335, DFS 1917, DFS-quad 2291, WFS 1067, DF+WF 1700, MW 53590, MW+DF 14160, DW 224149;
+# the bounds keep a margin of 2-4 for noise. Methods that see the wakefield (charge
+# change) must do far better.
 @pytest.mark.parametrize("method, factor", [
-    ("one-to-one", 100.0), ("DFS", 500.0), ("DFS-quad", 300.0), ("WFS", 200.0), ("DF+WF", 200.0),
+    ("one-to-one", 100.0), ("DFS", 500.0), ("DFS-quad", 700.0), ("WFS", 300.0), ("DF+WF", 500.0),
     ("MW", 10000.0), ("MW+DF", 5000.0), ("DW", 50000.0),
 ])
 def test_each_method_reduces_growth(cfg, uncorrected, initial, method, factor):

@@ -44,7 +44,8 @@ def test_thin_lens_fodo_phase_advance_and_beta_from_tracking():
     y = x.copy(); yp = xp.copy()
     sig = np.zeros((n, 3))
     z2 = np.zeros(lat.n_quads); zs = np.zeros(lat.n_structures); zb = np.zeros(lat.n_bpms)
-    lon = kernels.Longitudinal(strength, zs, np.zeros(2), np.zeros(2), np.zeros((2, 2)), np.array([0, 1]), 2)
+    lon = kernels.Longitudinal(strength, np.ones(lat.n_quads), zs, np.zeros(2), np.zeros(2), np.zeros((2, 2)),
+                               np.array([0, 1]), 2)
     beam = kernels.BeamState(e, x, xp, y, yp, sig, sig.copy(), np.ones(n))
     kernels.track(cell, kernels.Errors(z2, z2, zs, zs, zb, zb), lon, kernels.Kicks(z2, z2), beam,
                   kernels.empty_bpm_out(lat.n_bpms), kernels.TrackOptions(0, 1e300, False, False, False),
@@ -119,6 +120,21 @@ def test_adiabatic_damping_amplitude_scales_as_e_to_minus_quarter():
     assert np.polyfit(le, np.log(norm), 1)[0] == pytest.approx(-0.5, abs=0.03)
 
 
+def test_adiabatic_damping_in_constant_cells_scales_as_e_to_minus_half():
+    """Constant beta (the default lattice): both the amplitude and the Courant-Snyder
+    amplitude scale like E^-1/2 (geometric emittance ~ 1/E)."""
+    m = Machine(single_particle_cfg(), seed=None)
+    m.set_corrector_kicks(y=np.r_[1e-6, np.zeros(m.n_correctors - 1)])
+    p = m.pulse(force_tracking=True)
+    lat, d = m.lattice, m.design_optics()
+    norm, energy = [], []
+    for sel in np.array_split(np.arange(60, lat.n_bpms), 12):
+        basis = np.sqrt(d.beta_y[sel])[:, None] * np.stack([np.cos(d.phase_y[sel]), np.sin(d.phase_y[sel])], 1)
+        norm.append(np.hypot(*np.linalg.lstsq(basis, p.bpm_y[sel], rcond=None)[0]))
+        energy.append(np.mean(lat.bpm_energy[sel]))
+    assert np.polyfit(np.log(energy), np.log(norm), 1)[0] == pytest.approx(-0.5, abs=0.03)
+
+
 # ------------------------------------------------------------------ two-particle model
 def test_two_particle_model_matches_closed_form():
     """Constant energy, smooth focusing k (thin lenses every 0.1 m), head on a
@@ -151,7 +167,8 @@ def test_two_particle_model_matches_closed_form():
     sig = np.zeros((2, 3))
     zs = np.zeros(n_per); zb = np.zeros(n_bpm)
     out = kernels.empty_bpm_out(n_bpm)
-    lon = kernels.Longitudinal(np.array([-kq * energy]), zs, np.zeros(2), np.zeros(2), wake_c, np.array([0, 1]), 2)
+    lon = kernels.Longitudinal(np.array([-kq * energy]), np.ones(1), zs, np.zeros(2), np.zeros(2), wake_c,
+                               np.array([0, 1]), 2)
     kernels.track(line, kernels.Errors(np.zeros(1), np.zeros(1), zs, zs, zb, zb), lon,
                   kernels.Kicks(np.zeros(1), np.zeros(1)), kernels.BeamState(e, x, xp, y, yp, sig, sig.copy(),
                                                                            np.array([w_head, w_tail])),
@@ -354,3 +371,20 @@ def test_constant_energy_offset_is_the_same_all_along_the_linac():
     rc = design_response(m.lattice, cfg, 0.01, mode="constant")[1]
     rq = design_response(m.lattice, cfg, 0.0, 1 / 1.01, 1 / 1.01)[1]
     assert np.allclose(rc * 1.01, rq, rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize("name, exact", [("A", True), ("A-bane", False)])
+def test_chain_scaling_emulates_an_energy_change_where_steering_follows_the_quadrupoles(name, exact):
+    """DF scales both quadrupole chains by (1 + t) to emulate p0 / (1 + t). With steering
+    by quadrupole movers (A) the emulation is exact, kicks included; with fixed dipole
+    correctors (A-bane) the correctors' own dispersion is missed."""
+    from clic_vacc.machine import design
+    from clic_vacc.optics import design_response
+
+    cfg = load_machine_config(name, final_energy=40e9)
+    _, lat = design(cfg)
+    t = 0.01
+    scaled = design_response(lat, cfg, 0.0, 1 + t, 1 + t)[1]
+    energy = design_response(lat, cfg, -t / (1 + t), mode="constant")[1]
+    err = np.max(np.abs(scaled - energy)) / np.max(np.abs(scaled))
+    assert (err < 1e-9) if exact else (err > 1e-3), err
