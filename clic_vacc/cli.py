@@ -189,6 +189,18 @@ def cmd_figures(args) -> int:
     return 0
 
 
+def cmd_tables(args) -> int:
+    """Markdown tables of study results beside the seed's numbers."""
+    from .study import load_results
+    from .tables import reproduction_table
+
+    results = [r for d in args.study for r in load_results(os.path.join(d, "results.jsonl"))]
+    if args.machines:
+        results = [r for r in results if r["machine"] in args.machines.split(",")]
+    print(reproduction_table(results))
+    return 0
+
+
 def cmd_report(args) -> int:
     from .report import make_report
 
@@ -260,6 +272,11 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--resolution", type=float, default=1e-7, help="BPM resolution of the main tables [m]")
     sp.add_argument("--out", default="out/figures")
     sp.set_defaults(fn=cmd_figures)
+
+    sp = sub.add_parser("tables", help="markdown tables of study results beside the seed's numbers")
+    sp.add_argument("--study", action="append", default=[], help="study directory (repeatable)")
+    sp.add_argument("--machines", help="comma list to keep")
+    sp.set_defaults(fn=cmd_tables)
 
     sp = sub.add_parser("report", help="plots from an MCAP log of a ROS run")
     sp.add_argument("log", help="the .mcap file")

@@ -51,6 +51,8 @@ RECIPES: dict[str, dict | None] = {
                                                dict(until_s=2800.0, method="MW"),
                                                dict(until_s=math.inf, method="MW", weight_abs=10.0)]),
 }
+# the seed's own choice: responses from the wake-free optics model instead of measured
+RECIPES.update({f"{name}-model": dict(RECIPES[name], response="model") for name in ("DW", "DW-schedule", "DF+WF")})
 
 
 @dataclass
