@@ -23,6 +23,14 @@ import time
 import numpy as np
 
 
+def _file_backend():
+    """The CLI writes image files: choose the non-interactive backend (the
+    library never selects one; scripts and notebooks choose their own)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+
+
 def _machine(args):
     from .config import load_machine_config
     from .machine import Machine
@@ -62,8 +70,7 @@ def cmd_track(args) -> int:
 
 
 def _plot_track(m, p, path):
-    import matplotlib
-    matplotlib.use("Agg")
+    _file_backend()
     import matplotlib.pyplot as plt
 
     s = m.lattice.bpm_s
@@ -118,6 +125,7 @@ def cmd_study(args) -> int:
                        overrides=json.loads(args.settings or "{}"),
                        machine_overrides=json.loads(args.set or "{}"))
     print(f"study: {len(tasks)} tasks -> {args.out}", flush=True)
+    _file_backend()
     t0 = time.perf_counter()
     results = run_study(tasks, args.out, workers=args.workers, scheduler=args.scheduler,
                         progress_bar=not args.quiet)
@@ -130,6 +138,7 @@ def cmd_study(args) -> int:
 def cmd_summary(args) -> int:
     from .study import load_results, plot_study, write_summary
 
+    _file_backend()
     results = load_results(os.path.join(args.out, "results.jsonl"))
     files = write_summary(results, args.out) + plot_study(results, args.out)
     print(open(files[2], encoding="utf-8").read())
@@ -149,9 +158,7 @@ SEED_FINAL = {"DW": 10e-8, "DF+WF": 20e-8, "DW-schedule": 10e-8}  # seed, about 
 
 def cmd_figures(args) -> int:
     """Seed-style figures: Fig. 1 per machine, emittance along s and final emittance per method."""
-    import matplotlib
-
-    matplotlib.use("Agg")  # the CLI writes files; the library never picks a backend
+    _file_backend()
     import matplotlib.pyplot as plt
 
     from . import figures
@@ -159,7 +166,7 @@ def cmd_figures(args) -> int:
     from .machine import Machine
     from .report import save_figure
     from .seed_facts import fig1_trajectories
-    from .study import load_results, machine_seed
+    from .study import completed, load_results, machine_seed
 
     os.makedirs(args.out, exist_ok=True)
     written = []
@@ -170,7 +177,7 @@ def cmd_figures(args) -> int:
         figures.fig1(s, u10, u0, ax=ax)
         ax.set_title(f"machine {name} (seed {args.seed}), uncorrected: " + ax.get_title().split(": ", 1)[-1])
         written.append(save_figure(fig, args.out, f"fig1_{name}.png"))
-    results = [r for d in args.study for r in load_results(os.path.join(d, "results.jsonl"))]
+    results = completed([r for d in args.study for r in load_results(os.path.join(d, "results.jsonl"))])
     by = {}
     for r in results:
         if r.get("overrides") or r.get("machine_overrides") or r["bpm_resolution"] != args.resolution:
@@ -192,6 +199,7 @@ def cmd_figures(args) -> int:
 def cmd_report(args) -> int:
     from .report import make_report
 
+    _file_backend()
     for f in make_report(args.log, args.out):
         print(f)
     return 0

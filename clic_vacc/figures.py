@@ -66,3 +66,23 @@ def final_emittance(results_by_recipe: dict[str, list[dict]], ax=None, title: st
     if title:
         ax.set_title(title)
     return ax
+
+
+def emittance_vs_iteration(results_by_recipe: dict[str, list[dict]], ax=None, title: str | None = None):
+    """Median gamma eps_y at the linac end [m rad] after each window iteration, per recipe
+    (over the machines' common number of iterations)."""
+    ax = _axes(ax)
+    for name, rs in sorted(results_by_recipe.items()):
+        hist = [r["history"] for r in rs if r.get("history")]
+        if not hist:
+            continue
+        n = min(len(h) for h in hist)
+        vals = np.array([[np.nan if e["emittance_y"] is None else e["emittance_y"] for e in h[:n]] for h in hist])
+        with np.errstate(all="ignore"):
+            ax.semilogy(np.arange(1, n + 1), np.nanmedian(vals, axis=0), label=name)
+    ax.set_xlabel("window iteration")
+    ax.set_ylabel(r"median final $\gamma\epsilon_y$ [m rad]")
+    if title:
+        ax.set_title(title)
+    ax.legend(fontsize=8)
+    return ax

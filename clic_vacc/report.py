@@ -96,8 +96,8 @@ def nominal_profiles(run: dict) -> list[np.ndarray]:
 
 
 def make_report(path: str, out_dir: str) -> list[str]:
-    import matplotlib
-    matplotlib.use("Agg")
+    """Write the plots and report.json (module docstring); the caller chooses
+    the matplotlib backend (the CLI: Agg)."""
     import matplotlib.pyplot as plt
 
     run = load_run(path)

@@ -7,10 +7,21 @@ run on all local cores through a Dask distributed LocalCluster, or on an
 existing cluster given its scheduler address. Results append to
 `results.jsonl` as they finish, so an interrupted study resumes where it
 stopped; the summary (CSV + JSON + Markdown) and plots are made from that file.
+
+Resumption reuses a stored result only if its key matches: the key covers
+the task's fields, the recipe's content (RECIPES), the machine's resolved
+parameters (machine file plus overrides) and the package version, so
+editing a recipe or a machine file reruns the affected tasks. The BPM noise
+of a task is seeded from `Task.task_id` (the task's fields alone), so a
+rerun task sees the same noise as before. A task that cannot build its
+machine (e.g. a bad machine override), or that crashes, is recorded with
+status "failed" and its error; the study goes on, the summary leaves it
+out and names it, and a resumed study tries it again.
 """
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import math
@@ -20,7 +31,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .config import load_machine_config
+from . import __version__
+from .config import load_machine_config, resolve_machine_file
 from .correction import CorrectionSettings, run_correction
 from .interface import InProcessMachine
 from .machine import Machine
@@ -63,9 +75,45 @@ class Task:
     machine_overrides: dict = field(default_factory=dict)  # MachineConfig overrides
 
     @property
+    def task_id(self) -> str:
+        """Hash of the task's own fields; seeds the task's BPM noise stream."""
+        return _hash(dataclasses.asdict(self))
+
+    @property
     def key(self) -> str:
-        blob = json.dumps(dataclasses.asdict(self), sort_keys=True, default=str)
-        return hashlib.sha1(blob.encode()).hexdigest()[:16]
+        """Resume key: task fields, recipe content, resolved machine parameters, package version."""
+        return _hash(dict(task=dataclasses.asdict(self), recipe=recipe_content(self.recipe),
+                          machine=machine_parameters(self.machine, self.machine_overrides),
+                          version=__version__))
+
+
+def _hash(obj) -> str:
+    return hashlib.sha1(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def recipe_content(name: str):
+    """The recipe's settings as stored in RECIPES (None: no correction); KeyError if unknown."""
+    return RECIPES[name]
+
+
+def machine_parameters(machine: str, overrides: dict):
+    """The machine's parameters as loaded with the overrides, or the load error
+    (which the task will record). Cached per machine file version (path, mtime, size)."""
+    try:
+        path = resolve_machine_file(machine)
+        st = os.stat(path)
+        stamp = (os.path.abspath(path), st.st_mtime_ns, st.st_size)
+    except (OSError, ValueError) as exc:
+        return f"unloadable: {type(exc).__name__}: {exc}"
+    return _machine_parameters(machine, stamp, json.dumps(overrides, sort_keys=True, default=str))
+
+
+@functools.lru_cache(maxsize=64)
+def _machine_parameters(machine: str, stamp: tuple, overrides_json: str):
+    try:
+        return load_machine_config(machine, **json.loads(overrides_json)).as_dict()
+    except Exception as exc:  # noqa: BLE001 - a bad machine is a failed task, not a crash
+        return f"unloadable: {type(exc).__name__}: {exc}"
 
 
 def settings_for(task: Task) -> CorrectionSettings | None:
@@ -77,16 +125,37 @@ def settings_for(task: Task) -> CorrectionSettings | None:
     return CorrectionSettings.from_dict(d)
 
 
+def _record(task: Task) -> dict:
+    """What every result carries: the task, its keys, the recipe content, the version."""
+    return dict(dataclasses.asdict(task), key=task.key, task_id=task.task_id,
+                recipe_content=recipe_content(task.recipe), version=__version__)
+
+
+def failed_result(task: Task, error: str, wall_s: float = 0.0) -> dict:
+    """The record of a task that produced no result (machine not built, or a crash)."""
+    return dict(_record(task), status="failed", error=error, machine_seed=machine_seed(task.machine, task.seed),
+                emittance_x=None, emittance_y=None, wall_s=wall_s)
+
+
+def is_failed(result: dict) -> bool:
+    return result.get("status") == "failed"
+
+
 def run_task(task: Task | dict) -> dict:
-    """Run one task; returns a JSON-serialisable result (never raises for physics failures)."""
+    """Run one task; returns a JSON-serialisable result. Never raises for physics
+    failures (a diverging correction is a result with `error`), nor for a machine
+    that cannot be built (status "failed")."""
     if isinstance(task, dict):
         task = Task(**task)
     t0 = time.perf_counter()
-    cfg = load_machine_config(task.machine, **task.machine_overrides)
     seed = machine_seed(task.machine, task.seed)
     # the noise stream depends on the task too, so methods do not share noise
-    noise_seed = int(task.key[:8], 16)
-    machine = Machine(cfg, seed=seed, noise_seed=noise_seed, bpm_resolution=task.bpm_resolution)
+    noise_seed = int(task.task_id[:8], 16)
+    try:
+        cfg = load_machine_config(task.machine, **task.machine_overrides)
+        machine = Machine(cfg, seed=seed, noise_seed=noise_seed, bpm_resolution=task.bpm_resolution)
+    except Exception as exc:  # noqa: BLE001 - recorded, the study goes on
+        return failed_result(task, f"machine not built: {type(exc).__name__}: {exc}", time.perf_counter() - t0)
     iface = InProcessMachine(machine)
     ex0, ey0 = machine.initial_emittance()
     history = []
@@ -105,7 +174,7 @@ def run_task(task: Task | dict) -> dict:
     out, _ = machine.track_truth()
     s, ex, ey = machine.lattice.bpm_s, out.emittance_x, out.emittance_y
     step = max(1, len(s) // 64)
-    out = dict(dataclasses.asdict(task), key=task.key, machine_seed=seed,
+    out = dict(_record(task), status="done", machine_seed=seed,
                emittance_x_initial=ex0, emittance_y_initial=ey0,
                emittance_x=_nan_to_none(ex[-1]), emittance_y=_nan_to_none(ey[-1]),
                profile_s=s[::step].tolist(), profile_y=[_nan_to_none(v) for v in ey[::step]],
@@ -149,17 +218,27 @@ def load_results(path: str) -> list[dict]:
     return out
 
 
+def pending_tasks(tasks: list[Task], results: list[dict]) -> list[Task]:
+    """The tasks without a stored result of the same key (failed ones are tried again)."""
+    done = {r["key"] for r in results if not is_failed(r)}
+    return [t for t in tasks if t.key not in done]
+
+
 def run_study(tasks: list[Task], out_dir: str, workers: int | None = None, scheduler: str | None = None,
               progress_bar: bool = True) -> list[dict]:
-    """Run the tasks not yet in out_dir/results.jsonl; returns all results."""
+    """Run the tasks not yet in out_dir/results.jsonl; returns the latest result of every task."""
     os.makedirs(out_dir, exist_ok=True)
     path = os.path.join(out_dir, "results.jsonl")
-    done = {r["key"] for r in load_results(path)}
-    todo = [t for t in tasks if t.key not in done]
+    todo = pending_tasks(tasks, load_results(path))
     if todo:
         _execute(todo, path, workers, scheduler, progress_bar)
     keys = {t.key for t in tasks}
-    return [r for r in load_results(path) if r["key"] in keys]
+    latest: dict[str, dict] = {}
+    for r in load_results(path):  # in file order: a retried failure's new record replaces the old one
+        k = r.get("key")
+        if k in keys and (k not in latest or is_failed(latest[k])):
+            latest[k] = r
+    return list(latest.values())
 
 
 def _execute(todo, path, workers, scheduler, progress_bar):
@@ -176,12 +255,16 @@ def _execute(todo, path, workers, scheduler, progress_bar):
         client = Client(cluster)
     try:
         futures = client.map(run_task, [dataclasses.asdict(t) for t in todo], pure=False)
+        task_of = dict(zip(futures, todo))
         bar = tqdm(total=len(todo), desc="study", disable=not progress_bar)
         with open(path, "a", encoding="utf-8") as fh:
             if fh.tell() > 0 and not _ends_with_newline(path):
                 fh.write("\n")  # an interrupted write left half a line: keep new lines whole
             for fut in as_completed(futures):
-                res = fut.result()
+                try:
+                    res = fut.result()
+                except Exception as exc:  # noqa: BLE001 - a crashed task (or lost worker) is recorded
+                    res = failed_result(task_of[fut], f"task crashed: {type(exc).__name__}: {exc}")
                 fh.write(json.dumps(res) + "\n")
                 fh.flush()  # one finished task is never lost
                 bar.update(1)
@@ -198,10 +281,15 @@ def _ends_with_newline(path: str) -> bool:
         return fh.read(1) == b"\n"
 
 
+def completed(results: list[dict]) -> list[dict]:
+    """The results that have numbers (not failed)."""
+    return [r for r in results if not is_failed(r)]
+
+
 def summarize(results: list[dict]) -> list[dict]:
     """Median, 10th and 90th percentile of final gamma eps_y per (machine, recipe, resolution)."""
     groups: dict[tuple, list[dict]] = {}
-    for r in results:
+    for r in completed(results):
         groups.setdefault((r["machine"], r["recipe"], r["bpm_resolution"],
                            json.dumps(r.get("overrides", {}), sort_keys=True)), []).append(r)
     rows = []
@@ -236,6 +324,11 @@ def write_summary(results: list[dict], out_dir: str) -> list[str]:
             fh.write(f"| {r['machine']} | {r['recipe']} | {r['bpm_resolution'] * 1e6:g} | {ov} | {r['n']} "
                      f"| {_e8(r['median'])} | {_e8(r['p10'])} | {_e8(r['p90'])} | {r['lost']} "
                      f"| {r['windows']:.0f} | {r['pulses']:.0f} |\n")
+        failed = [r for r in results if is_failed(r)]
+        if failed:
+            fh.write(f"\n{len(failed)} failed task(s), not in the table:\n\n")
+            for r in failed:
+                fh.write(f"- {r['machine']} {r['recipe']} seed {r['seed']} (key {r['key']}): {r['error']}\n")
     return files
 
 
@@ -244,53 +337,31 @@ def _e8(v):
 
 
 def plot_study(results: list[dict], out_dir: str) -> list[str]:
-    import matplotlib
-    matplotlib.use("Agg")
+    """Plots per (machine, BPM resolution): median emittance along s, final
+    emittance per recipe, emittance at the end vs window iteration. Draws with
+    pyplot into files; the caller chooses the backend (the CLI: Agg)."""
     import matplotlib.pyplot as plt
 
+    from . import figures
     from .report import save_figure as _save
 
     files = []
     by = {}
-    for r in results:
+    for r in completed(results):
         by.setdefault((r["machine"], r["bpm_resolution"]), {}).setdefault(r["recipe"], []).append(r)
     for (machine, res), recipes in sorted(by.items()):
         tag = f"{machine}_res{res * 1e6:g}um"
         fig, ax = plt.subplots(figsize=(8, 5))
-        for name, rs in sorted(recipes.items()):
-            prof = np.array([[np.nan if v is None else v for v in r["profile_y"]] for r in rs])
-            ax.semilogy(rs[0]["profile_s"], np.nanmedian(prof, axis=0), label=f"{name} (n={len(rs)})")
-        ax.set_xlabel("s [m]")
-        ax.set_ylabel(r"median $\gamma\epsilon_y$ [m rad]")
-        ax.set_title(f"machine {machine}, BPM resolution {res * 1e6:g} um: emittance along the linac")
-        ax.legend(fontsize=8)
+        figures.emittance_along_s(recipes, ax=ax, title=f"machine {machine}, BPM resolution {res * 1e6:g} um: "
+                                                        "emittance along the linac")
         files.append(_save(fig, out_dir, f"emittance_vs_s_{tag}.png"))
 
         fig, ax = plt.subplots(figsize=(8, 5))
-        names = sorted(recipes)
-        data = [[(r["emittance_y"] or np.inf) for r in recipes[n]] for n in names]
-        for i, d in enumerate(data):
-            d = np.array(d)
-            ax.scatter(np.full(d.size, i) + np.linspace(-0.15, 0.15, d.size), np.where(np.isfinite(d), d, np.nan),
-                       s=12)
-            ax.hlines(np.median(d), i - 0.3, i + 0.3, color="k")
-        ax.set_yscale("log")
-        ax.set_xticks(range(len(names)), names, rotation=30, ha="right")
-        ax.set_ylabel(r"final $\gamma\epsilon_y$ [m rad]")
-        ax.set_title(f"machine {machine}: final emittance per method (line: median)")
+        figures.final_emittance(recipes, ax=ax, title=f"machine {machine}: final emittance per method (line: median)")
         files.append(_save(fig, out_dir, f"final_emittance_{tag}.png"))
 
         fig, ax = plt.subplots(figsize=(8, 5))
-        for name, rs in sorted(recipes.items()):
-            hist = [r["history"] for r in rs if r["history"]]
-            if not hist:
-                continue
-            n = min(len(h) for h in hist)
-            vals = np.array([[np.nan if e["emittance_y"] is None else e["emittance_y"] for e in h[:n]] for h in hist])
-            ax.semilogy(np.arange(1, n + 1), np.nanmedian(vals, axis=0), label=name)
-        ax.set_xlabel("window iteration")
-        ax.set_ylabel(r"median final $\gamma\epsilon_y$ [m rad]")
-        ax.set_title(f"machine {machine}: emittance at the linac end vs iteration")
-        ax.legend(fontsize=8)
+        figures.emittance_vs_iteration(recipes, ax=ax,
+                                       title=f"machine {machine}: emittance at the linac end vs iteration")
         files.append(_save(fig, out_dir, f"emittance_vs_iteration_{tag}.png"))
     return files
