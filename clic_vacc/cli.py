@@ -6,7 +6,9 @@ Commands:
   correct run one correction in-process and report before/after
   study   methods x machines x seeds x BPM resolutions, parallel (Dask), resumable
   summary re-make the summary and plots of a study directory
-  export  write a built machine as JSON or CSV tables
+  twiss   design optics (beta, phase advance, energy) and dispersion along s,
+          slice offsets and slice emittance along the bunch at chosen s
+  export  write a built machine as JSON or CSV tables (or an xtrack line / MAD-X sequence)
   report  plots from an MCAP log of a ROS run
   recover rewrite an MCAP log cut short by a crash into a complete one
           (also installed as `recover`: ros2 run clic_vacc recover IN OUT)
@@ -145,6 +147,102 @@ def cmd_summary(args) -> int:
     return 0
 
 
+def _locations(text: str, lattice) -> list[float]:
+    """s [m] of the BPMs named by a comma list of s values or 'end', each BPM once."""
+    from .diagnostics import bpm_at
+
+    bpms = []
+    for v in (t.strip() for t in text.split(",")):
+        if v:
+            j = bpm_at(lattice, lattice.length if v == "end" else float(v))
+            if j not in bpms:
+                bpms.append(j)
+    return [float(lattice.bpm_s[j]) for j in bpms]
+
+
+def cmd_twiss(args) -> int:
+    """Design optics and dispersion along s; the bunch slice by slice at chosen s."""
+    import csv
+
+    from .correction import CorrectionSettings, run_correction
+    from .diagnostics import bunch_at
+    from .interface import InProcessMachine
+    from .optics import TABLE_COLUMNS, optics_table
+
+    t0 = time.perf_counter()
+    m = _machine(args)
+    lat = m.lattice
+    aligned = m.seed is None and not args.misalignment
+    print(f"machine {m.cfg.name}: {lat.length:.1f} m, {m.n_correctors} quadrupoles, {m.n_bpms} BPMs; "
+          f"design energy {m.cfg.injection_energy / 1e9:.2f} -> {lat.bpm_energy[-1] / 1e9:.2f} GeV")
+    print("misalignments: " + ("none (aligned design line: no bends, so no dispersion)" if aligned
+                                else f"seed {m.seed}" if m.seed is not None else args.misalignment))
+    tab = optics_table(lat, m.cfg, None if aligned else m.misalignment, *m.corrector_kicks())
+    print(f"{'s [m]':>8} {'E [GeV]':>8} {'beta_x [m]':>10} {'beta_y [m]':>10} {'mu_x/2pi':>9} {'mu_y/2pi':>9} "
+          f"{'D_y const [mm]':>14} {'D_y inj [mm]':>12}")
+    shown = sorted({int(min(np.searchsorted(lat.bpm_s, v), m.n_bpms - 1))
+                    for v in np.arange(0.0, lat.length + 1.0, args.every)})
+    for i in shown:
+        print(f"{tab['s'][i]:8.1f} {tab['energy'][i] / 1e9:8.2f} {tab['beta_x'][i]:10.3f} {tab['beta_y'][i]:10.3f} "
+              f"{tab['phase_x'][i] / (2 * math.pi):9.3f} {tab['phase_y'][i] / (2 * math.pi):9.3f} "
+              f"{tab['dy_constant'][i] * 1e3:14.4f} {tab['dy_injection'][i] * 1e3:12.4f}")
+    print(f"rms D_y over the BPMs: constant offset {np.sqrt(np.mean(tab['dy_constant'] ** 2)) * 1e3:.4f} mm, "
+          f"injection offset {np.sqrt(np.mean(tab['dy_injection'] ** 2)) * 1e3:.4f} mm")
+    if args.csv:
+        os.makedirs(os.path.dirname(os.path.abspath(args.csv)), exist_ok=True)
+        with open(args.csv, "w", newline="", encoding="utf-8") as fh:
+            w = csv.writer(fh)
+            w.writerow(TABLE_COLUMNS)
+            for i in range(m.n_bpms):
+                w.writerow([int(tab["bpm"][i])] + [repr(float(tab[c][i])) for c in TABLE_COLUMNS[1:]])
+        print(f"csv: {args.csv}")
+
+    where = _locations(args.at, lat)
+    states = [bunch_at(m, where, "uncorrected" if not any(np.any(k) for k in m.corrector_kicks()) else "as set")]
+    if args.correct:
+        settings = CorrectionSettings.from_dict(dict(method=args.correct, response=args.response))
+        res = run_correction(InProcessMachine(m), settings)
+        states.append(bunch_at(m, where, f"after {args.correct}"))
+        print(f"{args.correct} ({args.response} responses): {res.pulses_used} pulses")
+    e0y = m.initial_emittance()[1]
+    print(f"{'state':>16} {'s [m]':>8} {'y centroid [um]':>15} {'rms slice dy [um]':>17} {'slice eps_y max':>15} "
+          f"{'projected eps_y':>15} [m rad]")
+    for diags in states:
+        for d in diags:
+            ok = d.charge_fraction > 0
+            spread = float(np.sqrt(np.sum(d.charge_fraction[ok] * (d.y[ok] - d.centroid_y) ** 2)
+                                   / np.sum(d.charge_fraction[ok])))
+            print(f"{d.label:>16} {d.s:8.1f} {d.centroid_y * 1e6:15.3f} {spread * 1e6:17.4f} "
+                  f"{np.nanmax(d.emittance_y):15.4e} {d.projected_y:15.4e}")
+    if args.out:
+        _file_backend()
+        import matplotlib.pyplot as plt
+
+        from . import figures
+        from .report import save_figure
+
+        os.makedirs(args.out, exist_ok=True)
+        opt = m.design_optics()
+        fig, axes = plt.subplots(4, 1, figsize=(9, 11), sharex=True)
+        figures.beta_functions(opt, axes[0], title=f"machine {m.cfg.name}: design optics")
+        figures.phase_advance(opt, axes[1])
+        figures.design_energy(opt, axes[2])
+        figures.dispersion(tab["s"], {"D_y, constant momentum offset": tab["dy_constant"],
+                                      "D_y, injection offset": tab["dy_injection"]}, axes[3],
+                           title="aligned: D = 0" if aligned else None)
+        tag = f"{m.cfg.name}" + ("" if aligned else f"_seed{m.seed}")
+        files = [save_figure(fig, args.out, f"optics_{tag}.png")]
+        fig, axes = plt.subplots(len(states), 2, figsize=(12, 4.2 * len(states)), squeeze=False)
+        for row, diags in zip(axes, states):
+            figures.slice_offsets(diags, row[0], title=f"slice offsets ({diags[0].label})")
+            figures.slice_emittance(diags, row[1], initial=e0y, title=f"slice emittance ({diags[0].label})")
+        files.append(save_figure(fig, args.out, f"slices_{tag}.png"))
+        for f in files:
+            print(f"plot: {f}")
+    print(f"wall time {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
 def cmd_export(args) -> int:
     from .export import export_machine
 
@@ -217,9 +315,10 @@ def build_parser() -> argparse.ArgumentParser:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="command", required=True)
 
-    def machine_args(sp):
+    def machine_args(sp, seed=1):
         sp.add_argument("--machine", default="A", help="A, B, C or a machine YAML path (default A)")
-        sp.add_argument("--seed", type=int, default=1, help="misalignment seed; -1 = perfectly aligned")
+        sp.add_argument("--seed", type=int, default=seed, help=f"misalignment seed; -1 = perfectly aligned "
+                                                               f"(default {seed})")
         sp.add_argument("--misalignment", help="misalignment file (.npz/.json) instead of a seed")
         sp.add_argument("--set", help='JSON of machine parameter overrides, e.g. \'{"final_energy": 30e9}\'')
 
@@ -255,6 +354,19 @@ def build_parser() -> argparse.ArgumentParser:
     sp = sub.add_parser("summary", help="re-make the summary and plots of a study directory")
     sp.add_argument("--out", default="out/study")
     sp.set_defaults(fn=cmd_summary)
+
+    sp = sub.add_parser("twiss", help="design optics and dispersion along s; slice offsets and emittance "
+                                      "along the bunch")
+    machine_args(sp, seed=-1)
+    sp.add_argument("--every", type=float, default=200.0, help="print spacing [m]")
+    sp.add_argument("--at", default="100,800,end",
+                    help="where to show the bunch slice by slice: comma list of s [m] or 'end' (the first BPM at "
+                         "or after each)")
+    sp.add_argument("--correct", metavar="METHOD", help="also show the bunch after this correction (e.g. DW)")
+    sp.add_argument("--response", default="measured", choices=["measured", "model"])
+    sp.add_argument("--csv", help="write the table at every BPM to this CSV file")
+    sp.add_argument("--out", default="out/twiss", help="plot directory ('' = no plot)")
+    sp.set_defaults(fn=cmd_twiss)
 
     sp = sub.add_parser("export", help="export the built machine (elements, offsets, beam) as JSON or CSV")
     machine_args(sp)

@@ -1,6 +1,8 @@
 """Figures in the style of the seed's: Fig. 1 (the N/10 trajectory against the
 wake-free one over 800 m), emittance along s per method (Figs. 2-5) and the
-final emittance per method.
+final emittance per method; the design optics (beta, phase advance, design
+energy, dispersion along s) and the bunch slice by slice (the "banana" of
+slice offsets, slice emittance) for `python -m clic_vacc twiss`.
 
 Every function draws into a matplotlib Axes it is given (or a new one) and
 returns it; none selects a backend or saves a file, so scripts, notebooks
@@ -85,4 +87,90 @@ def emittance_vs_iteration(results_by_recipe: dict[str, list[dict]], ax=None, ti
     if title:
         ax.set_title(title)
     ax.legend(fontsize=8)
+    return ax
+
+
+# --------------------------------------------------------------- optics (twiss)
+def beta_functions(opt, ax=None, title: str | None = None):
+    """beta_x, beta_y [m] of the design particle at the BPMs against s [m]."""
+    ax = _axes(ax)
+    ax.plot(opt.bpm_s, opt.beta_x, lw=1.0, label=r"$\beta_x$")
+    ax.plot(opt.bpm_s, opt.beta_y, lw=1.0, label=r"$\beta_y$")
+    ax.set_xlabel("s [m]")
+    ax.set_ylabel(r"$\beta$ at the BPMs [m]")
+    if title:
+        ax.set_title(title)
+    ax.legend(fontsize=8)
+    return ax
+
+
+def phase_advance(opt, ax=None, title: str | None = None):
+    """Betatron phase advance from the line entrance, mu / 2 pi [1], against s [m]."""
+    ax = _axes(ax)
+    ax.plot(opt.bpm_s, opt.phase_x / (2 * np.pi), lw=1.0, label=r"$\mu_x / 2\pi$")
+    ax.plot(opt.bpm_s, opt.phase_y / (2 * np.pi), lw=1.0, ls="--", label=r"$\mu_y / 2\pi$")
+    ax.set_xlabel("s [m]")
+    ax.set_ylabel(r"phase advance $\mu / 2\pi$ [1]")
+    if title:
+        ax.set_title(title)
+    ax.legend(fontsize=8)
+    return ax
+
+
+def design_energy(opt, ax=None, title: str | None = None):
+    """Design energy [GeV] at the BPMs against s [m]."""
+    ax = _axes(ax)
+    ax.plot(opt.bpm_s, opt.bpm_energy / 1e9, lw=1.2)
+    ax.set_xlabel("s [m]")
+    ax.set_ylabel("design energy [GeV]")
+    if title:
+        ax.set_title(title)
+    return ax
+
+
+def dispersion(s, curves: dict, ax=None, title: str | None = None):
+    """Dispersion curves {label: D [m]} at the BPMs against s [m], shown in mm."""
+    ax = _axes(ax)
+    for label, d in curves.items():
+        ax.plot(s, np.asarray(d) * 1e3, lw=0.9, label=label)
+    ax.set_xlabel("s [m]")
+    ax.set_ylabel(r"$D = du/d\delta$ [mm]")
+    if title:
+        ax.set_title(title)
+    if curves:
+        ax.legend(fontsize=8)
+    return ax
+
+
+# ------------------------------------------------------------ along the bunch
+def slice_offsets(diags, ax=None, relative: bool = True, plane: str = "y", title: str | None = None):
+    """The "banana": offset of every slice [um] against z [mm] (head at z > 0),
+    one curve per SliceDiagnostics; relative=True subtracts the bunch centroid."""
+    ax = _axes(ax)
+    for d in diags:
+        u = d.y if plane == "y" else d.x
+        c = (d.centroid_y if plane == "y" else d.centroid_x) if relative else 0.0
+        ax.plot(d.z * 1e3, (u - c) * 1e6, ".-", ms=3, lw=0.9, label=f"{d.label} s = {d.s:.0f} m".strip())
+    ax.set_xlabel("z [mm] (head > 0)")
+    ax.set_ylabel(f"slice {plane}" + (" - bunch centroid" if relative else "") + " [um]")
+    if title:
+        ax.set_title(title)
+    ax.legend(fontsize=7)
+    return ax
+
+
+def slice_emittance(diags, ax=None, plane: str = "y", initial: float | None = None, title: str | None = None):
+    """Normalised slice emittance [m rad] against z [mm], one curve per
+    SliceDiagnostics; the injected emittance as a dotted line if given."""
+    ax = _axes(ax)
+    for d in diags:
+        e = d.emittance_y if plane == "y" else d.emittance_x
+        ax.semilogy(d.z * 1e3, e, ".-", ms=3, lw=0.9, label=f"{d.label} s = {d.s:.0f} m".strip())
+    if initial is not None:
+        ax.axhline(initial, color="0.5", ls=":", lw=1.0, label="injected")
+    ax.set_xlabel("z [mm] (head > 0)")
+    ax.set_ylabel(rf"slice $\gamma\epsilon_{plane}$ [m rad]")
+    if title:
+        ax.set_title(title)
+    ax.legend(fontsize=7)
     return ax

@@ -5,7 +5,10 @@ particle (no wakes, no misalignments): beta [m] and betatron phase [rad]
 at every BPM and quadrupole, both planes. `design_response` gives the
 model's corrector-to-BPM responses R12-like [m/rad] for an on-axis design
 particle, optionally energy-offset or with scaled quadrupole chains, using
-the same kernel as the machine.
+the same kernel as the machine. `design_orbit` and `dispersion` track that
+design particle (one macroparticle, no wakes, no aperture) through the
+line with given misalignments and corrector kicks: its orbit at the BPMs,
+and the dispersion D = du/d(delta) [m] by a central difference.
 """
 from __future__ import annotations
 
@@ -84,10 +87,10 @@ def design_optics(lat: Lattice, cfg: MachineConfig) -> DesignOptics:
                         lat.quad_chain.copy(), *(np.array(out[k]) for k in ("bx", "by", "px", "py", "qbx", "qby")))
 
 
-def design_response(lat: Lattice, cfg: MachineConfig, energy_offset: float = 0.0, scale_f: float = 1.0,
-                    scale_d: float = 1.0, mode: str = "injection", gradient_end: float = 0.0):
-    """Model responses (resp_x, resp_y) [m/rad], shape (n_bpms, n_quads), of a
-    design particle: one slice, no wakes, the design gain per structure."""
+def _design_particle(lat: Lattice, cfg: MachineConfig, energy_offset: float = 0.0, scale_f: float = 1.0,
+                     scale_d: float = 1.0, mode: str = "injection", gradient_end: float = 0.0):
+    """Kernel inputs of the design particle: one slice, no wakes, the design
+    gain per structure; returns (Longitudinal, injection energy [eV], structure factors)."""
     factor = np.ones(lat.n_structures)
     e0 = cfg.injection_energy
     if mode == "injection":
@@ -100,6 +103,14 @@ def design_response(lat: Lattice, cfg: MachineConfig, energy_offset: float = 0.0
     lon = kernels.Longitudinal(chain_strengths(lat, scale_f, scale_d), factor,
                                np.array([lat.design_gain / cfg.structure_length]), np.zeros(1),
                                np.zeros((1, 1)), np.zeros(1, dtype=np.int64), 1)
+    return lon, e0, factor
+
+
+def design_response(lat: Lattice, cfg: MachineConfig, energy_offset: float = 0.0, scale_f: float = 1.0,
+                    scale_d: float = 1.0, mode: str = "injection", gradient_end: float = 0.0):
+    """Model responses (resp_x, resp_y) [m/rad], shape (n_bpms, n_quads), of a
+    design particle: one slice, no wakes, the design gain per structure."""
+    lon, e0, factor = _design_particle(lat, cfg, energy_offset, scale_f, scale_d, mode, gradient_end)
     # energy of the design particle at each quadrupole
     quad_elem = np.flatnonzero(lat.element_type == QUADRUPOLE)
     n_struct_before = np.searchsorted(np.flatnonzero(lat.element_type == STRUCTURE), quad_elem)
@@ -112,3 +123,68 @@ def design_response(lat: Lattice, cfg: MachineConfig, energy_offset: float = 0.0
     kernels.corrector_responses(cl.arrays, lon, cl.quad_action, lat.quad_energy, np.ones(1), snap, rx, ry, fx, fy,
                                 np.zeros(nq))
     return rx, ry
+
+
+def design_orbit(lat: Lattice, cfg: MachineConfig, misalignment: kernels.Errors | None = None,
+                 kicks_x=None, kicks_y=None, energy_offset: float = 0.0, mode: str = "constant"):
+    """Orbit (x, y) [m] of the design particle at every BPM, w.r.t. the straight
+    survey line (BPM offsets play no part), through misaligned quadrupoles
+    (structure offsets act only through wakes, which the design particle has
+    none of) with corrector kicks [rad at the design energy]. `mode` as in
+    `design_response`: 'constant' keeps the relative momentum offset all along
+    (E0 (1 + delta) and every structure's gain times 1 + delta), 'injection'
+    offsets only the injection energy (delta fades like E0 / E)."""
+    if mode not in ("constant", "injection"):
+        raise ValueError(f"mode must be 'constant' or 'injection', got {mode!r}")
+    nq, ns, nb = lat.n_quads, lat.n_structures, lat.n_bpms
+    zq, zs, zb = np.zeros(nq), np.zeros(ns), np.zeros(nb)
+    m = misalignment
+    err = kernels.Errors(zq, zq, zs, zs, zb, zb) if m is None else kernels.Errors(
+        np.asarray(m.quad_dx, float), np.asarray(m.quad_dy, float), zs, zs, zb, zb)
+    lon, e0, _ = _design_particle(lat, cfg, energy_offset, mode=mode)
+    kx = np.zeros(nq) if kicks_x is None else np.asarray(kicks_x, dtype=float)
+    ky = np.zeros(nq) if kicks_y is None else np.asarray(kicks_y, dtype=float)
+    if kx.shape != (nq,) or ky.shape != (nq,):
+        raise ValueError(f"kicks must have {nq} values per plane")
+    beam = kernels.BeamState(np.array([e0]), *(np.zeros(1) for _ in range(4)), np.zeros((1, 3)), np.zeros((1, 3)),
+                             np.ones(1))
+    out = kernels.empty_bpm_out(nb)
+    opt = kernels.TrackOptions(0, 1e300, False, False, False)
+    kernels.track(lat.compiled().arrays, err, lon, kernels.Kicks(kx * lat.quad_energy, ky * lat.quad_energy), beam,
+                  out, opt, np.zeros((1, 1)))
+    return out.x.copy(), out.y.copy()
+
+
+def dispersion(lat: Lattice, cfg: MachineConfig, misalignment: kernels.Errors | None = None,
+               kicks_x=None, kicks_y=None, mode: str = "constant", delta: float = 1e-4):
+    """Dispersion (D_x, D_y) [m] of the design particle at every BPM: du/d(delta)
+    by a central difference of `design_orbit` at +-delta (error O(delta^2)).
+
+    For a constant relative momentum offset (mode 'constant') or an offset of
+    the injection energy only (mode 'injection': the derivative is taken with
+    respect to the injection offset delta_0). The linac has no bends: the
+    aligned line without kicks has D = 0 exactly; quadrupole offsets and
+    corrector kicks make the dispersion that DFS and DW correct."""
+    xp, yp = design_orbit(lat, cfg, misalignment, kicks_x, kicks_y, delta, mode)
+    xm, ym = design_orbit(lat, cfg, misalignment, kicks_x, kicks_y, -delta, mode)
+    return (xp - xm) / (2.0 * delta), (yp - ym) / (2.0 * delta)
+
+
+TABLE_COLUMNS = ("bpm", "s", "energy", "beta_x", "beta_y", "phase_x", "phase_y",
+                 "dx_constant", "dy_constant", "dx_injection", "dy_injection")
+TABLE_UNITS = dict(bpm="1", s="m", energy="eV", beta_x="m", beta_y="m", phase_x="rad", phase_y="rad",
+                   dx_constant="m", dy_constant="m", dx_injection="m", dy_injection="m")
+
+
+def optics_table(lat: Lattice, cfg: MachineConfig, misalignment: kernels.Errors | None = None,
+                 kicks_x=None, kicks_y=None, delta: float = 1e-4) -> dict[str, np.ndarray]:
+    """Per BPM: s, design energy, beta and phase (design), and the design
+    particle's dispersion for a constant and for an injection momentum offset
+    (with the given misalignments and kicks; zero for the aligned line).
+    Columns TABLE_COLUMNS, units TABLE_UNITS."""
+    opt = design_optics(lat, cfg)
+    dxc, dyc = dispersion(lat, cfg, misalignment, kicks_x, kicks_y, "constant", delta)
+    dxi, dyi = dispersion(lat, cfg, misalignment, kicks_x, kicks_y, "injection", delta)
+    return dict(bpm=np.arange(lat.n_bpms), s=opt.bpm_s, energy=opt.bpm_energy, beta_x=opt.beta_x, beta_y=opt.beta_y,
+                phase_x=opt.phase_x, phase_y=opt.phase_y, dx_constant=dxc, dy_constant=dyc,
+                dx_injection=dxi, dy_injection=dyi)
