@@ -22,10 +22,13 @@
   <exec_depend>python3-matplotlib</exec_depend>
   <exec_depend>python3-dask</exec_depend>
   <exec_depend>python3-mcap</exec_depend>
+  <!-- PyPI (requirements.txt): clic_vacc.export's xtrack Line and the cross-code optics test -->
+  <exec_depend>python3-xtrack</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
   <test_depend>python3-rosbags</test_depend>
   <test_depend>python3-mcap-ros2-support</test_depend>
+  <test_depend>python3-xtrack</test_depend>
 
   <export>
     <build_type>ament_python</build_type>

@@ -244,9 +244,9 @@ def cmd_twiss(args) -> int:
 
 
 def cmd_export(args) -> int:
-    from .export import export_machine
+    from .export import export_as
 
-    for f in export_machine(_machine(args), args.path):
+    for f in export_as(_machine(args), args.path, args.format):
         print(f)
     return 0
 
@@ -370,7 +370,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     sp = sub.add_parser("export", help="export the built machine (elements, offsets, beam) as JSON or CSV")
     machine_args(sp)
-    sp.add_argument("path", help="output .json or .csv")
+    sp.add_argument("path", help="output .json or .csv (tables), .xtrack.json (xtrack Line), .madx (MAD-X sequence)")
+    sp.add_argument("--format", default="auto", choices=["auto", "json", "csv", "xtrack", "madx"],
+                    help="default: from the file name (docs/optics.md)")
     sp.set_defaults(fn=cmd_export)
 
     sp = sub.add_parser("figures", help="seed-style figures: Fig. 1, emittance along s and final emittance per method")
