@@ -82,50 +82,44 @@ def emittance_vs_iteration(results_by_recipe: dict[str, list[dict]], ax=None, ti
         vals = np.array([[np.nan if e["emittance_y"] is None else e["emittance_y"] for e in h[:n]] for h in hist])
         with np.errstate(all="ignore"):
             ax.semilogy(np.arange(1, n + 1), np.nanmedian(vals, axis=0), label=name)
-    ax.set_xlabel("window iteration")
-    ax.set_ylabel(r"median final $\gamma\epsilon_y$ [m rad]")
+    return _finish(ax, "window iteration", r"median final $\gamma\epsilon_y$ [m rad]", title)
+
+
+def _finish(ax, xlabel: str, ylabel: str, title: str | None, legend: int | None = 8):
+    """Axis labels, the title if given, a legend of that font size (None: no legend)."""
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
     if title:
         ax.set_title(title)
-    ax.legend(fontsize=8)
+    if legend:
+        ax.legend(fontsize=legend)
     return ax
 
 
 # --------------------------------------------------------------- optics (twiss)
+def _planes(ax, s, ux, uy, labels, ylabel, title):
+    ax.plot(s, ux, lw=1.0, label=labels[0])
+    ax.plot(s, uy, lw=1.0, ls="--", label=labels[1])
+    return _finish(ax, "s [m]", ylabel, title)
+
+
 def beta_functions(opt, ax=None, title: str | None = None):
     """beta_x, beta_y [m] of the design particle at the BPMs against s [m]."""
-    ax = _axes(ax)
-    ax.plot(opt.bpm_s, opt.beta_x, lw=1.0, label=r"$\beta_x$")
-    ax.plot(opt.bpm_s, opt.beta_y, lw=1.0, label=r"$\beta_y$")
-    ax.set_xlabel("s [m]")
-    ax.set_ylabel(r"$\beta$ at the BPMs [m]")
-    if title:
-        ax.set_title(title)
-    ax.legend(fontsize=8)
-    return ax
+    return _planes(_axes(ax), opt.bpm_s, opt.beta_x, opt.beta_y, (r"$\beta_x$", r"$\beta_y$"),
+                   r"$\beta$ at the BPMs [m]", title)
 
 
 def phase_advance(opt, ax=None, title: str | None = None):
     """Betatron phase advance from the line entrance, mu / 2 pi [1], against s [m]."""
-    ax = _axes(ax)
-    ax.plot(opt.bpm_s, opt.phase_x / (2 * np.pi), lw=1.0, label=r"$\mu_x / 2\pi$")
-    ax.plot(opt.bpm_s, opt.phase_y / (2 * np.pi), lw=1.0, ls="--", label=r"$\mu_y / 2\pi$")
-    ax.set_xlabel("s [m]")
-    ax.set_ylabel(r"phase advance $\mu / 2\pi$ [1]")
-    if title:
-        ax.set_title(title)
-    ax.legend(fontsize=8)
-    return ax
+    return _planes(_axes(ax), opt.bpm_s, opt.phase_x / (2 * np.pi), opt.phase_y / (2 * np.pi),
+                   (r"$\mu_x / 2\pi$", r"$\mu_y / 2\pi$"), r"phase advance $\mu / 2\pi$ [1]", title)
 
 
 def design_energy(opt, ax=None, title: str | None = None):
     """Design energy [GeV] at the BPMs against s [m]."""
     ax = _axes(ax)
     ax.plot(opt.bpm_s, opt.bpm_energy / 1e9, lw=1.2)
-    ax.set_xlabel("s [m]")
-    ax.set_ylabel("design energy [GeV]")
-    if title:
-        ax.set_title(title)
-    return ax
+    return _finish(ax, "s [m]", "design energy [GeV]", title, legend=None)
 
 
 def dispersion(s, curves: dict, ax=None, title: str | None = None):
@@ -133,44 +127,33 @@ def dispersion(s, curves: dict, ax=None, title: str | None = None):
     ax = _axes(ax)
     for label, d in curves.items():
         ax.plot(s, np.asarray(d) * 1e3, lw=0.9, label=label)
-    ax.set_xlabel("s [m]")
-    ax.set_ylabel(r"$D = du/d\delta$ [mm]")
-    if title:
-        ax.set_title(title)
-    if curves:
-        ax.legend(fontsize=8)
-    return ax
+    return _finish(ax, "s [m]", r"$D = du/d\delta$ [mm]", title, legend=8 if curves else None)
 
 
 # ------------------------------------------------------------ along the bunch
+def _along_bunch(ax, diags, values, ylabel, title, log=False):
+    for d in diags:
+        (ax.semilogy if log else ax.plot)(d.z * 1e3, values(d), ".-", ms=3, lw=0.9,
+                                          label=f"{d.label} s = {d.s:.0f} m".strip())
+    return _finish(ax, "z [mm] (head > 0)", ylabel, title, legend=7)
+
+
 def slice_offsets(diags, ax=None, relative: bool = True, plane: str = "y", title: str | None = None):
     """The "banana": offset of every slice [um] against z [mm] (head at z > 0),
     one curve per SliceDiagnostics; relative=True subtracts the bunch centroid."""
-    ax = _axes(ax)
-    for d in diags:
-        u = d.y if plane == "y" else d.x
-        c = (d.centroid_y if plane == "y" else d.centroid_x) if relative else 0.0
-        ax.plot(d.z * 1e3, (u - c) * 1e6, ".-", ms=3, lw=0.9, label=f"{d.label} s = {d.s:.0f} m".strip())
-    ax.set_xlabel("z [mm] (head > 0)")
-    ax.set_ylabel(f"slice {plane}" + (" - bunch centroid" if relative else "") + " [um]")
-    if title:
-        ax.set_title(title)
-    ax.legend(fontsize=7)
-    return ax
+    def values(d):
+        u, c = (d.y, d.centroid_y) if plane == "y" else (d.x, d.centroid_x)
+        return (u - (c if relative else 0.0)) * 1e6
+
+    return _along_bunch(_axes(ax), diags, values,
+                        f"slice {plane}" + (" - bunch centroid" if relative else "") + " [um]", title)
 
 
 def slice_emittance(diags, ax=None, plane: str = "y", initial: float | None = None, title: str | None = None):
     """Normalised slice emittance [m rad] against z [mm], one curve per
     SliceDiagnostics; the injected emittance as a dotted line if given."""
     ax = _axes(ax)
-    for d in diags:
-        e = d.emittance_y if plane == "y" else d.emittance_x
-        ax.semilogy(d.z * 1e3, e, ".-", ms=3, lw=0.9, label=f"{d.label} s = {d.s:.0f} m".strip())
     if initial is not None:
         ax.axhline(initial, color="0.5", ls=":", lw=1.0, label="injected")
-    ax.set_xlabel("z [mm] (head > 0)")
-    ax.set_ylabel(rf"slice $\gamma\epsilon_{plane}$ [m rad]")
-    if title:
-        ax.set_title(title)
-    ax.legend(fontsize=7)
-    return ax
+    return _along_bunch(ax, diags, lambda d: d.emittance_y if plane == "y" else d.emittance_x,
+                        rf"slice $\gamma\epsilon_{plane}$ [m rad]", title, log=True)

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from clic_vacc.config import load_machine_config
-from clic_vacc.constants import BPM, DRIFT, QUADRUPOLE, STRUCTURE
+from clic_vacc.constants import BPM, QUADRUPOLE, STRUCTURE
 from clic_vacc.diagnostics import bpm_at, bunch_at
 from clic_vacc.machine import Machine
 from clic_vacc.optics import TABLE_COLUMNS, design_optics, design_orbit, dispersion, optics_table
@@ -29,25 +29,28 @@ def short():
 
 
 def walk_orbit_y(lat, cfg, q_kick, theta, delta, mode):
-    """y at every BPM of one particle: thin quadrupoles k1l E_design / E (y
-    defocused for k1l > 0), a corrector kick theta E_design / E at quadrupole
-    q_kick, structures as half drift, damping y' *= E_in / E_out, half drift."""
+    """y at every BPM after a kick theta E_design / E at quadrupole q_kick, as
+    products of 2x2 maps in (y, y'): drift [[1, L], [0, 1]]; thin quadrupole
+    [[1, 0], [+k1l E_design / E, 1]] (y is defocused for k1l > 0); structure:
+    half drift, diag(1, E_in / E_out), half drift."""
     e = cfg.injection_energy * (1 + delta)
     gain = lat.design_gain * (1 + delta if mode == "constant" else 1.0)
-    y, yp, out = 0.0, 0.0, []
+    v = np.zeros(2)
+    out = []
     for t, L, i in zip(lat.element_type, lat.element_length, lat.element_index):
-        if t == DRIFT:
-            y += L * yp
-        elif t == STRUCTURE:
-            y += 0.5 * L * yp
-            yp *= e / (e + gain)
+        if t == STRUCTURE:
+            half = np.array([[1.0, 0.5 * L], [0.0, 1.0]])
+            v = half @ np.diag([1.0, e / (e + gain)]) @ half @ v
             e += gain
-            y += 0.5 * L * yp
         elif t == QUADRUPOLE:
             ratio = lat.quad_energy[i] / e
-            yp += lat.quad_k1l[i] * ratio * y + (theta * ratio if i == q_kick else 0.0)
+            v = np.array([[1.0, 0.0], [lat.quad_k1l[i] * ratio, 1.0]]) @ v
+            if i == q_kick:
+                v = v + np.array([0.0, theta * ratio])
         elif t == BPM:
-            out.append(y)
+            out.append(v[0])
+        else:
+            v = np.array([[1.0, L], [0.0, 1.0]]) @ v
     return np.array(out)
 
 
