@@ -26,6 +26,7 @@ import hashlib
 import json
 import math
 import os
+import sys
 import time
 from dataclasses import dataclass, field
 
@@ -265,6 +266,10 @@ def _execute(todo, path, workers, scheduler, progress_bar):
                     res = fut.result()
                 except Exception as exc:  # noqa: BLE001 - a crashed task (or lost worker) is recorded
                     res = failed_result(task_of[fut], f"task crashed: {type(exc).__name__}: {exc}")
+                if res.get("key") != task_of[fut].key:  # the worker keyed it with other files or version
+                    print(f"study: warning: task {task_of[fut].key} came back with key {res.get('key')} "
+                          f"(version {res.get('version')}): the worker's clic_vacc or machine files differ "
+                          "from this process's; it will not count as done here", file=sys.stderr, flush=True)
                 fh.write(json.dumps(res) + "\n")
                 fh.flush()  # one finished task is never lost
                 bar.update(1)
