@@ -8,7 +8,8 @@ Steps (msg_docs/topics.md, "How to match a reading to a state"):
   1. /clic/layout (latched) names the BPMs and correctors;
      /clic/corrector/readback (latched) has the applied kicks and revision.
   2. A /clic/bpm/y message is [pulse_id, stamp_sec, stamp_nanosec, population,
-     energy offset, scale_f, scale_d, corrector revision, reading of BPM 0..n-1].
+     energy offset, scale_f, scale_d, corrector revision, energy offset mode,
+     reading of BPM 0..n-1]: the layout's "state_fields" name the state part.
   3. Publish the full y kick array on /clic/corrector/y/setpoint [rad];
      wait for a readback with a higher revision echoing exactly those kicks.
   4. Use only BPM pulses with pulse_id >= the readback's applied_at_pulse_id
@@ -31,7 +32,6 @@ COMMAND = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=Reli
                      durability=DurabilityPolicy.VOLATILE)
 STREAM = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=200, reliability=ReliabilityPolicy.BEST_EFFORT,
                     durability=DurabilityPolicy.VOLATILE)
-N_STATE = 8  # state fields before the readings in a BPM message
 
 
 def main(argv=None) -> int:
@@ -66,13 +66,14 @@ def main(argv=None) -> int:
     try:
         wait("layout and readback", lambda: got["layout"] and got["readback"])
         names = got["layout"]["corrector_names"]
+        n_state = len(got["layout"]["state_fields"])  # state fields before the readings in a BPM message
         n = len(names)
         i = names.index(a.corrector)
         rb = got["readback"]
         revision, ky = rb[0], rb[2 + n:2 + 2 * n]
         before = pulse(revision)
         print(f"{len(got['layout']['bpm_names'])} BPMs, {n} correctors; revision {revision:.0f}, "
-              f"pulse {before[0]:.0f}: BPM{0:04d} y = {before[N_STATE] * 1e6:.3f} um")
+              f"pulse {before[0]:.0f}: BPM{0:04d} y = {before[n_state] * 1e6:.3f} um")
 
         ky = list(ky)
         ky[i] += a.kick
@@ -81,7 +82,7 @@ def main(argv=None) -> int:
              and got["readback"][2 + n:2 + 2 * n] == ky)
         new_revision, applied_at = got["readback"][0], got["readback"][1]
         after = pulse(new_revision, applied_at)
-        diff = [(y1 - y0) * 1e6 for y0, y1 in zip(before[N_STATE:], after[N_STATE:])]
+        diff = [(y1 - y0) * 1e6 for y0, y1 in zip(before[n_state:], after[n_state:])]
         j = max(range(len(diff)), key=lambda k: abs(diff[k]))
         print(f"set {a.corrector} y {ky[i] * 1e6:+.3f} urad: revision {new_revision:.0f} from pulse {applied_at:.0f}; "
               f"pulse {after[0]:.0f}: largest change {diff[j]:+.3f} um at BPM{j:04d}")
