@@ -365,12 +365,21 @@ def test_constant_energy_offset_is_the_same_all_along_the_linac():
     assert _mean_final_energy(m) / e0 - 1 == pytest.approx(0.01, rel=1e-9)
     m.set_energy_offset(0.01, mode="injection")  # fades like 1/E
     assert _mean_final_energy(m) / e0 - 1 == pytest.approx(0.01 * cfg.injection_energy / e0, rel=0.05)
-    # the model's design particle agrees: responses of a constant offset = chains scaled by 1/(1 + delta)
+    # the model's design particle agrees: the response of a constant offset = chains scaled by
+    # 1/(1 + delta). On A steering is by quadrupole movers, so the kicks scale with the chains and
+    # the responses are equal; fixed dipoles (A-bane) kick 1/(1 + delta) less at higher energy
+    # while the scaled chains leave them as they are.
     from clic_vacc.optics import design_response
 
+    assert cfg.corrector_follows_quadrupole
     rc = design_response(m.lattice, cfg, 0.01, mode="constant")[1]
     rq = design_response(m.lattice, cfg, 0.0, 1 / 1.01, 1 / 1.01)[1]
-    assert np.allclose(rc * 1.01, rq, rtol=1e-9, atol=1e-12)
+    assert np.max(np.abs(rc - rq)) < 1e-9 * np.max(np.abs(rq))
+    cfg_b = load_machine_config("A-bane", final_energy=60e9)
+    mb = Machine(cfg_b, seed=None)
+    rc = design_response(mb.lattice, cfg_b, 0.01, mode="constant")[1]
+    rq = design_response(mb.lattice, cfg_b, 0.0, 1 / 1.01, 1 / 1.01)[1]
+    assert np.max(np.abs(rc * 1.01 - rq)) < 1e-9 * np.max(np.abs(rq))
 
 
 @pytest.mark.parametrize("name, exact", [("A", True), ("A-bane", False)])
