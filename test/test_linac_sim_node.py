@@ -209,8 +209,9 @@ def running_machine(tmp: Path, params: dict, listen=(), name: str = "test_listen
     machine pulses. late_join: the listener joins only after the machine
     has pulsed, so latched topics must come through transient_local.
 
-    Yields a dict (proc, listener, env, domain_id, tmp); at the end stops the
-    machine with SIGINT and asserts a clean exit (0, no traceback)."""
+    Yields a dict (proc, listener, env, domain_id, tmp, expected_rc); at the end
+    stops the machine with SIGINT and asserts a clean exit (expected_rc, 0 unless
+    the test killed it; no traceback)."""
     with ros_helpers.DomainLease() as domain_id:
         env = ros_helpers.base_env()
         env["ROS_DOMAIN_ID"] = str(domain_id)
@@ -235,13 +236,15 @@ def running_machine(tmp: Path, params: dict, listen=(), name: str = "test_listen
                 listener.subscribe(topic, typ, qos, keep=keep)
             listener.wait_for(lambda: listener.latest(cv.TOPIC_BPM_Y), 120,
                               f"the machine's first pulse (log: {proc.log_path})")
-            yield dict(proc=proc, listener=listener, env=env, domain_id=domain_id, tmp=tmp)
+            run = dict(proc=proc, listener=listener, env=env, domain_id=domain_id, tmp=tmp, expected_rc=0)
+            yield run  # a test that kills the machine itself sets run["expected_rc"]
         finally:
             if listener is not None:
                 listener.close()
             rc = stop_process(proc)
             log = proc.log_path.read_text()
-            assert rc == 0, f"linac_sim exit {rc}\n{log[-3000:]}"
+            expected = run["expected_rc"] if listener is not None else 0
+            assert rc == expected, f"linac_sim exit {rc}\n{log[-3000:]}"
             assert "Traceback" not in log, log[-3000:]
 
 

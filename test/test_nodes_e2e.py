@@ -332,14 +332,21 @@ def test_dw_corrector_sigint_stops_within_a_pulse_wait(exact_machine):
     reset_machine(exact_machine)
 
 
-def test_dw_corrector_machine_lost(tmp_path, machine_yaml):
-    """The machine stops during the correction: exit status 4 after timeout_s
-    of silence, status machine_lost in the summary and on /diagnostics."""
-    with running_machine(tmp_path, _sim_params(machine_yaml), E2E_TOPICS, name="e2e_lost",
+@pytest.mark.parametrize("how", ["SIGINT", "SIGKILL"])
+def test_dw_corrector_machine_lost(tmp_path, machine_yaml, how):
+    """The machine stops (SIGINT) or is killed (kill -9) during the correction:
+    exit status 4 after timeout_s of silence, status machine_lost in the summary
+    and on /diagnostics."""
+    with running_machine(tmp_path, _sim_params(machine_yaml), E2E_TOPICS, name=f"e2e_lost_{how}",
                          allow_module_fallback=False) as run:
         def kill_machine(dw, lis):
             first_progress(dw, lis)
-            assert stop_process(run["proc"]) == 0
+            if how == "SIGINT":
+                assert stop_process(run["proc"]) == 0
+            else:
+                run["expected_rc"] = -signal.SIGKILL
+                run["proc"].kill()
+                assert run["proc"].wait(10) == -signal.SIGKILL
 
         # timeout_s also bounds the connection: localhost discovery took up to 2.7 s here
         out = run_corrector(run, dict(timeout_s=5.0, linger_s=0.5), during=kill_machine)
