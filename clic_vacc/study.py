@@ -221,6 +221,21 @@ def load_results(path: str) -> list[dict]:
     return out
 
 
+def latest_per_task(results: list[dict]) -> list[dict]:
+    """One record per task (machine, recipe, seed, resolution, overrides), the last
+    completed one in file order (else the last failure). A study resumed under a new
+    key (another version, an edited recipe) appends the same task again; tables and
+    plots must count it once."""
+    latest: dict[str, dict] = {}
+    for r in results:
+        t = Task(machine=r["machine"], recipe=r["recipe"], seed=r["seed"], bpm_resolution=r["bpm_resolution"],
+                 overrides=r.get("overrides") or {}, machine_overrides=r.get("machine_overrides") or {})
+        k = t.task_id
+        if k not in latest or not is_failed(r) or is_failed(latest[k]):
+            latest[k] = r
+    return list(latest.values())
+
+
 def pending_tasks(tasks: list[Task], results: list[dict]) -> list[Task]:
     """The tasks without a stored result of the same key (failed ones are tried again)."""
     done = {r["key"] for r in results if not is_failed(r)}

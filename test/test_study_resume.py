@@ -96,3 +96,24 @@ def test_a_later_success_replaces_a_recorded_failure(tmp_path):
         fh.write(json.dumps(failed_result(t, "task crashed: KilledWorker")) + "\n")
     res = run_study([t], str(out), workers=1, progress_bar=False)
     assert len(res) == 1 and res[0]["status"] == "done"
+
+
+def test_a_task_rerun_under_a_new_key_counts_once_in_tables():
+    """A resumed study under a new key appends the same task again (same machine,
+    recipe, seed); tables and plots take the latest completed record, once."""
+    from clic_vacc.tables import rows
+    from clic_vacc.study import latest_per_task
+
+    def rec(seed, key, ey, failed=False):
+        d = dict(machine="A", recipe="DW", seed=seed, bpm_resolution=1e-7, overrides={}, machine_overrides={},
+                 key=key, emittance_y=None if failed else ey, transmission=1.0, pulses=10, wall_s=1.0,
+                 profile_s=[0.0], profile_emittance_y=[ey])
+        if failed:
+            d.update(status="failed", error="x")
+        return d
+
+    results = [rec(1, "old1", 2e-8), rec(2, "old2", 3e-8), rec(1, "new1", 4e-8), rec(2, "new2", 0, failed=True)]
+    latest = latest_per_task(results)
+    assert sorted((r["seed"], r["key"]) for r in latest) == [(1, "new1"), (2, "old2")]
+    (row,) = rows(latest)
+    assert row["n"] == 2 and row["median"] == pytest.approx(3.5e-8)
