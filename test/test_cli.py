@@ -44,3 +44,17 @@ def test_bad_input_gives_a_clear_error(args, message):
     r = run(*args)
     assert r.returncode == 2
     assert message in r.stderr and "Traceback" not in r.stderr
+
+
+@pytest.mark.parametrize("method", ["DW", "DF+WF"])
+def test_correct_keeps_its_interface_and_last_line(method):
+    """`clic_vacc correct --machine A --seed S --method M` on the default machine A
+    (a 20 GeV cut for time): its last line gives the final gamma*eps_y before -> after."""
+    import re
+
+    r = run("correct", "--machine", "A", "--seed", "2", "--method", method, "--set", SHORT)
+    assert r.returncode == 0, r.stderr
+    last = r.stdout.strip().splitlines()[-1]
+    m = re.search(r"final gamma\*eps_y (\S+) -> (\S+) m rad", last)
+    assert m and last.startswith(f"{method} (measured responses)"), last
+    assert float(m.group(2)) < float(m.group(1)), last
