@@ -357,19 +357,24 @@ def corrector_responses(lat, lon, quad_action, quad_energy_design, macro_weight,
 
 
 @njit(cache=True, nogil=True)
-def affine(base, resp, kicks, n, out):
-    """out[i] = base[i] + sum_q resp[i, q] kicks[q] for i < n: a linear-model reading.
+def affine(base, resp_t, kicks, n, out):
+    """out[i] = base[i] + sum_q resp_t[q, i] kicks[q] for i < n: a linear-model reading.
 
-    Here rather than numpy's BLAS: single-threaded and in a fixed order, so a
-    pulse gives the same bits whatever the BLAS thread count of the process
-    (a study worker and the main process must agree), and a busy second core
-    cannot slow it down (BLAS threads spin-wait)."""
-    nq = kicks.size
+    resp_t is the response matrix corrector-major (n_quad, n_bpm), so the
+    inner loop runs over contiguous memory and vectorises. Here rather than
+    numpy's BLAS: single-threaded and in a fixed order (for each i the sum
+    runs q = 0, 1, ... as a plain row loop would; a zero kick adds nothing),
+    so a pulse gives the same bits whatever the BLAS thread count of the
+    process (a study worker and the main process must agree), and a busy
+    second core cannot slow it down (BLAS threads spin-wait)."""
     for i in range(n):
-        acc = base[i]
-        for q in range(nq):
-            acc += resp[i, q] * kicks[q]
-        out[i] = acc
+        out[i] = base[i]
+    for q in range(kicks.size):
+        k = kicks[q]
+        if k != 0.0:
+            r = resp_t[q]
+            for i in range(n):
+                out[i] += r[i] * k
 
 
 @njit(cache=True, nogil=True)

@@ -46,7 +46,7 @@ from .tracking import Tracker
 class LinearModel:
     base_x: np.ndarray  # BPM centroids with zero kicks [m] (BPM offsets subtracted)
     base_y: np.ndarray
-    resp_x: np.ndarray  # (n_bpm, n_quad) [m/rad]
+    resp_x: np.ndarray  # (n_bpm, n_quad) [m/rad]; a transposed view: resp_x.T is C-contiguous (kernels.affine)
     resp_y: np.ndarray
     final_base_x: np.ndarray  # (n_macro, 2) u [m], u' [rad] at the line end
     final_base_y: np.ndarray
@@ -89,7 +89,9 @@ def build_linear_model(tracker: Tracker, lon: kernels.Longitudinal, e0: np.ndarr
     zero = np.zeros(lat.n_quads)
     out, fin, snap = tracker.track(lon, e0, zero, zero, mis, want_snap=True, aperture=1e300)
     nb, nq, n = lat.n_bpms, lat.n_quads, tracker.n_macro
-    rx, ry = np.zeros((nb, nq)), np.zeros((nb, nq))
+    # stored corrector-major (resp.T C-contiguous): a pulse's base + R theta then
+    # runs over contiguous columns (kernels.affine), 2.6x faster, same bits
+    rx, ry = np.zeros((nq, nb)).T, np.zeros((nq, nb)).T
     fx, fy = np.zeros((nq, n, 2)), np.zeros((nq, n, 2))
     rmax = np.zeros(nq)
     cl = lat.compiled(tracker.cfg.wake_kicks)
@@ -180,6 +182,12 @@ class ConditionCache:
     def remember(self, c: Condition, reach: "Reach") -> None:
         """A tracked pulse of c that lost nothing: a reference for the bound."""
         self._entry(c).reach = reach
+
+    def ready(self, c: Condition) -> bool:
+        """Whether the linear model of c is built (no build is requested)."""
+        with self._lock:
+            e = self._entries.get(c)
+        return e is not None and e.linear is not None
 
     def linear(self, c: Condition, wait: bool = True) -> LinearModel | None:
         """The linear model of c; with wait=False (background mode) None until it is built."""

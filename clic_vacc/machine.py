@@ -127,6 +127,7 @@ class Machine:
         self._pulse_id = 0
         self._design: DesignOptics | None = None
         self._mean_loss_per_particle: float | None = None
+        self._repeat = None  # (key, noise-free result, final) of the last pulse (pulse())
 
     # ------------------------------------------------------------------ layout
     @property
@@ -249,8 +250,7 @@ class Machine:
         subset); the others read NaN and the final-emittance truth is NaN.
         """
         c = self.condition
-        lat, m = self.lattice, self.misalignment
-        nb = lat.n_bpms
+        nb = self.lattice.n_bpms
         if upto_bpm is not None:
             upto_bpm = int(upto_bpm)
             if not 0 <= upto_bpm < nb:
@@ -258,19 +258,58 @@ class Machine:
             if upto_bpm == nb - 1:
                 upto_bpm = None
         n_read = nb if upto_bpm is None else upto_bpm + 1
+        # Settings unchanged since the last pulse (no set_* call: same revision):
+        # the physics is deterministic, so the noise-free result is the same;
+        # only the BPM noise is drawn anew. An uncorrected machine that loses
+        # beam (tracked, tens of ms) then pulses as fast as a corrected one.
+        # Forced tracking is never taken from it; a pulse tracked only because
+        # its linear model was still being built is reused until the model is
+        # ready (then the next pulse is computed from the model).
+        key = None if force_tracking else (self._revision, upto_bpm, bool(profile))
+        rep = self._repeat
+        if key is not None and rep is not None and rep[0] == key and (rep[2] or not self.conditions.ready(c)):
+            bx, by, trans, truth, tracked = rep[1]
+            truth = dataclasses.replace(truth, **{f: v.copy() for f, v in vars(truth).items()
+                                                  if isinstance(v, np.ndarray)})
+        else:
+            result, final = self._compute(c, upto_bpm, n_read, profile, force_tracking)
+            bx, by, trans, truth, tracked = result
+            self._repeat = (key, result, final) if key is not None else None
+        valid = trans >= MIN_TRANSMISSION
+        rx = np.full(nb, np.nan)
+        ry = np.full(nb, np.nan)
+        noise = self.bpm_resolution
+        if noise > 0:
+            bx = bx + self._noise.normal(0.0, noise, n_read)
+            by = by + self._noise.normal(0.0, noise, n_read)
+        rx[:n_read] = np.where(valid, bx, np.nan)
+        ry[:n_read] = np.where(valid, by, np.nan)
+        valid_all = np.zeros(nb, dtype=bool)
+        valid_all[:n_read] = valid
+        self._pulse_id += 1
+        return Pulse(self._pulse_id, rx, ry, valid_all, c, truth, tracked)
+
+    def _compute(self, c: Condition, upto_bpm: int | None, n_read: int, profile: bool, force_tracking: bool):
+        """The noise-free part of a pulse, ((BPM centroids minus BPM offsets x,
+        y, transmission, Truth, tracked), final): final is False for a pulse
+        tracked only because its linear model is not built yet."""
+        lat, m = self.lattice, self.misalignment
+        nb = lat.n_bpms
         tracked = profile or force_tracking or not self.cfg.linear_cache
         truth = None
         lm = None if tracked else self.conditions.linear(c, wait=False)
+        final = tracked or lm is not None
         if lm is None:
             tracked = True  # no linear model (yet): track this pulse
         else:
-            bx, by = np.empty(n_read), np.empty(n_read)
-            kernels.affine(lm.base_x, lm.resp_x, self._kx, n_read, bx)
-            kernels.affine(lm.base_y, lm.resp_y, self._ky, n_read, by)
             # exact while nothing is lost: take it from the model only where the bound
             # proves the bunch stays inside the iris (linear_model.py), else track
+            # (checked first: a pulse that is tracked anyway skips the matrix products)
             upto = nb if upto_bpm is None else n_read - 1
             if self.conditions.loss_free_bound(c, self._kx, self._ky, upto) < self.cfg.iris_radius:
+                bx, by = np.empty(n_read), np.empty(n_read)
+                kernels.affine(lm.base_x, lm.resp_x.T, self._kx, n_read, bx)
+                kernels.affine(lm.base_y, lm.resp_y.T, self._ky, n_read, by)
                 if upto_bpm is None:
                     ux, uy = np.empty_like(lm.final_base_x), np.empty_like(lm.final_base_y)
                     kernels.affine_final(lm.final_base_x, lm.final_resp_x, self._kx, ux)
@@ -304,19 +343,7 @@ class Machine:
             truth = Truth(bx + m.bpm_dx[:n_read], by + m.bpm_dy[:n_read], trans, ex, ey,
                           out.emittance_x[:n_read].copy() if profile else None,
                           out.emittance_y[:n_read].copy() if profile else None, spread)
-        valid = trans >= MIN_TRANSMISSION
-        rx = np.full(nb, np.nan)
-        ry = np.full(nb, np.nan)
-        noise = self.bpm_resolution
-        if noise > 0:
-            bx = bx + self._noise.normal(0.0, noise, n_read)
-            by = by + self._noise.normal(0.0, noise, n_read)
-        rx[:n_read] = np.where(valid, bx, np.nan)
-        ry[:n_read] = np.where(valid, by, np.nan)
-        valid_all = np.zeros(nb, dtype=bool)
-        valid_all[:n_read] = valid
-        self._pulse_id += 1
-        return Pulse(self._pulse_id, rx, ry, valid_all, c, truth, tracked)
+        return (bx, by, trans, truth, tracked), final
 
     def track_truth(self) -> tuple[kernels.BpmOut, kernels.BeamState]:
         """Full tracking with the applied settings (truth only, no noise): BPM

@@ -170,3 +170,26 @@ def test_linear_pulses_never_hide_a_loss(short_cfg):
             if not p.tracked:
                 kinds["linear"] += 1
     assert kinds["linear"] > 0 and kinds["lossy"] > 0, kinds
+
+
+def test_unchanged_settings_repeat_the_physics_with_fresh_noise(short_cfg):
+    """A pulse under the settings of the last one reuses its noise-free result
+    (deterministic physics; a lossy uncorrected machine, tracked, then pulses
+    as fast as a corrected one): same truth, new noise, exact readings; any
+    setting change computes afresh."""
+    m = Machine(short_cfg.replace(bpm_resolution=1e-6), seed=3)
+    m.set_corrector_kicks(y=np.full(m.n_correctors, 9e-5))  # loses beam: every pulse tracked
+    first = m.pulse()
+    assert first.tracked and not first.valid.all()
+    again = m.pulse()
+    ref = m.pulse(force_tracking=True)  # the reference, never from the repeat
+    assert again.truth.emittance_y == ref.truth.emittance_y == first.truth.emittance_y
+    np.testing.assert_array_equal(again.truth.centroid_y, ref.truth.centroid_y)
+    np.testing.assert_array_equal(again.valid, ref.valid)
+    ok = again.valid
+    assert not np.array_equal(again.bpm_y[ok], first.bpm_y[ok])  # fresh noise
+    assert np.std(again.bpm_y[ok] - again.truth.centroid_y[ok] + m.misalignment.bpm_dy[ok]) < 3e-6
+    again.truth.centroid_y[:] = 0.0  # a consumer's change does not leak into the next pulse
+    assert np.array_equal(m.pulse().truth.centroid_y, ref.truth.centroid_y)
+    m.set_corrector_kicks(y=np.zeros(m.n_correctors))
+    assert m.pulse().truth.emittance_y != first.truth.emittance_y
