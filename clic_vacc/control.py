@@ -207,7 +207,10 @@ class MachineControl:
                 self.rejected += 1
                 raise SettingError(f"request queue full ({len(self._queue)} changes pending, at most "
                                    f"{self.max_pending}): rejected")
-            ch = Change(kind, v, source, self._frozen, self._frozen + 1 + self.latency)
+            effective = self._frozen + 1 + self.latency
+            if self._queue:  # never before a request queued earlier (latency lowered meanwhile)
+                effective = max(effective, self._queue[-1].effective)
+            ch = Change(kind, v, source, self._frozen, effective)
             self._queue.append(ch)
             self.accepted += 1
             return ch
@@ -215,7 +218,15 @@ class MachineControl:
     def next_effective(self) -> int:
         """The pulse a request submitted now would take effect at."""
         with self._lock:
-            return self._frozen + 1 + self.latency
+            return max(self._frozen + 1 + self.latency, self._queue[-1].effective if self._queue else 0)
+
+    def set_latency(self, latency_pulses: int) -> None:
+        """Change L for requests submitted from now on; queued ones keep their
+        pulse, and a later request never takes effect before an earlier one."""
+        if int(latency_pulses) < 0:
+            raise ValueError("latency_pulses must be >= 0")
+        with self._lock:
+            self.latency = int(latency_pulses)
 
     @property
     def frozen(self) -> int:

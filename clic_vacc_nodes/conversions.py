@@ -216,9 +216,10 @@ def json_safe(obj):
 
 
 # --------------------------------------------------------------- parameters
-def parameter_descriptor(name: str, default, text: str, rng: tuple | None) -> ParameterDescriptor:
-    """Read-only descriptor with a description and, for numbers, a range."""
-    d = ParameterDescriptor(name=name, description=text, read_only=True)
+def parameter_descriptor(name: str, default, text: str, rng: tuple | None,
+                         read_only: bool = True) -> ParameterDescriptor:
+    """Descriptor with a description and, for numbers, a range (read only unless told)."""
+    d = ParameterDescriptor(name=name, description=text, read_only=read_only)
     if rng is not None:
         if isinstance(default, float):
             d.floating_point_range = [FloatingPointRange(from_value=float(rng[0]), to_value=float(rng[1]), step=0.0)]

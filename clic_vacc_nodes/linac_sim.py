@@ -56,6 +56,7 @@ import yaml
 import rclpy
 from rclpy.node import Node
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rcl_interfaces.msg import SetParametersResult
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray, String
 
@@ -83,8 +84,10 @@ MACHINE_TOPICS = (cv.TOPIC_MACHINE_CONFIG, cv.TOPIC_LAYOUT, cv.TOPIC_BPM_X, cv.T
                   cv.TOPIC_SETPOINT_NAMED, cv.TOPIC_POPULATION, cv.TOPIC_ENERGY_OFFSET, cv.TOPIC_ENERGY_OFFSET_MODE,
                   cv.TOPIC_QUAD_SCALING)
 
-# name -> (default, description, range (lo, hi) or None). Declared up front,
-# read only (restart the node to change them), listed by --help.
+# name -> (default, description, range (lo, hi) or None). Declared up front
+# with their ranges, listed by --help. RUNTIME ones may be changed while the
+# node runs (`ros2 param set`; applied between two pulses), the others are
+# read only (restart the node to change them).
 PARAMETERS: dict[str, tuple[Any, str, tuple | None]] = {
     "machine": ("A", "machine configuration: 'A', 'B', 'C' (shipped) or a path to a machine YAML file", None),
     "seed": (0, "misalignment seed (10 um rms Gaussian offsets of quadrupoles, structures, BPMs); "
@@ -105,10 +108,14 @@ PARAMETERS: dict[str, tuple[Any, str, tuple | None]] = {
 }
 
 
+RUNTIME_PARAMETERS = ("rate_hz", "latency_pulses", "truth_profile_every", "bpm_resolution")
+
+
 def usage() -> str:
     return cv.parameter_usage(
         NODE_NAME, ["Virtual CLIC main linac (ROS 2 node); topics documented in msg_docs/topics.md."],
-        [(name, default, text, rng) for name, (default, text, rng) in PARAMETERS.items()])
+        [(name, default, text + (" (can be changed at run time)" if name in RUNTIME_PARAMETERS else ""), rng)
+         for name, (default, text, rng) in PARAMETERS.items()])
 
 
 def resolve_machine_file(machine: str) -> str:
@@ -129,11 +136,12 @@ class LinacSim(Node):
         super().__init__(NODE_NAME, **node_kwargs)
         t_node = time.monotonic()  # discovery of the graph runs from here, beside the machine build
         from clic_vacc.config import parse_machine_document
-        from clic_vacc.control import MachineControl, machine_layout
+        from clic_vacc.control import MachineControl
         from clic_vacc.machine import Machine
 
         for name, (default, _, _) in PARAMETERS.items():
-            self.declare_parameter(name, default, cv.parameter_descriptor(name, *PARAMETERS[name]))
+            self.declare_parameter(name, default, cv.parameter_descriptor(
+                name, *PARAMETERS[name], read_only=name not in RUNTIME_PARAMETERS))
         p = {name: self.get_parameter(name).value for name in PARAMETERS}
         self.params = p
         self.latency = int(p["latency_pulses"])
@@ -153,14 +161,10 @@ class LinacSim(Node):
         self.machine = Machine(cfg, seed=int(p["seed"]), misalignment=p["misalignment_file"] or None,
                                bpm_resolution=resolution, background_builds=True)
         self.control = MachineControl(self.machine, self.latency)
-        if resolution is not None:
-            entry = doc["parameters"]["bpm_resolution"]
-            entry["value"] = resolution
-            entry["why"] = f"set by the {NODE_NAME} parameter bpm_resolution"
-        # The design configuration only: the YAML has no seed and no offsets.
-        self.config_text = yaml.safe_dump(doc, sort_keys=False)
-        # Layout exactly as the in-process interface reports it.
-        self.layout = machine_layout(self.machine)
+        self._doc = doc
+        self._file_resolution = dict(doc["parameters"]["bpm_resolution"])  # the machine file's entry
+        self._resolution_set = resolution is not None
+        self._describe()
         self.n_bpms, self.n_corr = self.layout.n_bpms, self.layout.n_correctors
         self.hardware_id = f"clic_vacc/{cfg.name}"
 
@@ -171,6 +175,9 @@ class LinacSim(Node):
                            f"another namespace (--ros-args -r __ns:=/other)", EXIT_TOPICS_TAKEN)
 
         self._diag_lock = threading.Lock()
+        self._param_lock = threading.Lock()
+        self._param_pending: dict[str, Any] = {}  # accepted run-time changes, applied before the next pulse
+        self._wake = threading.Event()  # a parameter change or a stop: end the wait for the next pulse slot
         self._stop = threading.Event()
         self.done = threading.Event()  # pulse thread finished (max_pulses, error or stop)
         self._thread: threading.Thread | None = None
@@ -216,13 +223,80 @@ class LinacSim(Node):
         self._status_sub = self.create_subscription(DiagnosticArray, cv.TOPIC_DIAGNOSTICS, self._on_status,
                                                     cv.DIAGNOSTICS_QOS)
 
-        self.pub_config.publish(String(data=self.config_text))
-        self.pub_layout.publish(String(data=cv.layout_json(self.layout, self.latency)))
+        self._publish_description()
         self._publish_readback()
+        self.add_on_set_parameters_callback(self._on_set_parameters)
         self.get_logger().info(
             f"machine {cfg.name} ({path}): {self.n_bpms} BPMs, {self.n_corr} correctors, "
             f"{self.layout.bpm_s[-1]:.1f} m; rate {self.rate_hz:g} Hz (0 = free running), "
             f"latency {self.latency} pulses; topics under {self.bpm_topics[0].rsplit('/bpm/', 1)[0]}/")
+
+    # ------------------------------------------------------------ parameters
+    def _describe(self) -> None:
+        """The design configuration (the YAML has no seed and no offsets; an
+        overridden bpm_resolution says so) and the layout, exactly as the
+        in-process interface reports it."""
+        from clic_vacc.control import machine_layout
+
+        doc = self._doc
+        entry = doc["parameters"]["bpm_resolution"] = dict(self._file_resolution)
+        if self._resolution_set:
+            entry["value"] = self.machine.bpm_resolution
+            entry["why"] = f"set by the {NODE_NAME} parameter bpm_resolution"
+        self.config_text = yaml.safe_dump(doc, sort_keys=False)
+        self.layout = machine_layout(self.machine)
+
+    def _publish_description(self) -> None:
+        self.pub_config.publish(String(data=self.config_text))
+        self.pub_layout.publish(String(data=cv.layout_json(self.layout, self.latency)))
+
+    def _on_set_parameters(self, params) -> SetParametersResult:
+        """`ros2 param set`: rclpy has refused read-only parameters, wrong types
+        and values outside the declared ranges already (with its reason);
+        the run-time ones are queued here and applied between two pulses."""
+        changes = {}
+        for prm in params:
+            if prm.name not in RUNTIME_PARAMETERS:
+                return SetParametersResult(successful=False, reason=(
+                    f"{prm.name} cannot change at run time (restart {NODE_NAME}); run-time parameters: "
+                    f"{', '.join(RUNTIME_PARAMETERS)}"))
+            lo, hi = PARAMETERS[prm.name][2]
+            if not lo <= prm.value <= hi:  # rclpy checks too; never trust a NaN
+                return SetParametersResult(successful=False, reason=f"{prm.name} {prm.value!r} outside [{lo}, {hi}]")
+            changes[prm.name] = prm.value
+        with self._param_lock:
+            self._param_pending.update(changes)
+        self._wake.set()
+        if self._thread is None:  # not pulsing (yet): nothing to wait for
+            self._apply_parameters()
+        return SetParametersResult(successful=True, reason="applied before the next pulse")
+
+    def _apply_parameters(self) -> None:
+        """Apply accepted run-time parameter changes (between two pulses)."""
+        with self._param_lock:
+            changes, self._param_pending = self._param_pending, {}
+        if not changes:
+            return
+        describe = False
+        for name, value in changes.items():
+            if name == "rate_hz":
+                self.rate_hz = float(value)
+            elif name == "truth_profile_every":
+                self.profile_every = int(value)
+            elif name == "latency_pulses":
+                self.latency = int(value)
+                self.control.set_latency(self.latency)
+                describe = True
+            elif name == "bpm_resolution":
+                v = float(value)
+                self._resolution_set = v >= 0
+                self.machine.bpm_resolution = v if v >= 0 else self.machine.cfg.bpm_resolution
+                describe = True
+            self.params[name] = value
+        if describe:
+            self._describe()
+            self._publish_description()
+        self.get_logger().info("parameters changed: " + ", ".join(f"{k}={v!r}" for k, v in changes.items()))
 
     # ------------------------------------------------------------ the graph
     def _others(self, own_publishers: int) -> str:
@@ -285,6 +359,7 @@ class LinacSim(Node):
 
     def stop(self, timeout: float = 5.0) -> None:
         self._stop.set()
+        self._wake.set()
         if self._thread is not None:
             self._thread.join(timeout)
         self.machine.conditions.close()
@@ -388,17 +463,23 @@ class LinacSim(Node):
         self._shared_reported = others
 
     def _run(self) -> None:
-        period = 1.0 / self.rate_hz if self.rate_hz > 0 else 0.0
-        next_pulse = t_start = time.monotonic()
-        next_status = next_pulse
+        rate = None
+        next_status = time.monotonic()
         try:
             while not self._stop.is_set():
+                self._wake.clear()
+                self._apply_parameters()
+                if self.rate_hz != rate:  # at start, or rate_hz changed: a new schedule from now
+                    rate = self.rate_hz
+                    period = 1.0 / rate if rate > 0 else 0.0
+                    next_pulse = t_start = time.monotonic()
+                    pulses0, missed0 = self.pulses, self.missed_slots
                 now = time.monotonic()
                 if now >= next_status:
                     self._status()
                     next_status = now + STATUS_PERIOD_S
                 if period and now < next_pulse:
-                    self._stop.wait(min(next_pulse, next_status) - now)
+                    self._wake.wait(min(next_pulse, next_status) - now)
                     continue
                 self.pulse_once()
                 if not period:
@@ -410,7 +491,7 @@ class LinacSim(Node):
                     # (the slots it skipped count as missed pulses)
                     next_pulse = max(next_pulse + period, time.monotonic() - period)
                     slots = int((time.monotonic() - t_start) / period)  # slots due before this instant
-                    self.missed_slots = max(self.missed_slots, slots - self.pulses)
+                    self.missed_slots = max(self.missed_slots, missed0 + slots - (self.pulses - pulses0))
                 if self.max_pulses and self.pulses >= self.max_pulses:
                     self._status()
                     break

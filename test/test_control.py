@@ -46,6 +46,26 @@ def test_setpoint_takes_effect_after_latency_pulses(machine, latency):
     np.testing.assert_array_equal(c.readback()[3], y)
 
 
+def test_lowering_the_latency_never_reorders_requests(machine):
+    """latency_pulses changed at run time: new requests use the new L, but a
+    request never takes effect before one queued earlier (so its announced
+    effective pulse is the pulse it is applied at)."""
+    c = MachineControl(machine, 5)
+    c.pulse()
+    first = c.submit("population", 0.6e9)
+    c.set_latency(0)
+    second = c.submit("population", 0.7e9)
+    assert (first.effective, second.effective) == (7, 7)
+    applied = {}
+    for _ in range(7):
+        p, st, prep = c.pulse()
+        applied[prep.pulse_id] = [ch.value for ch in prep.applied]
+    assert applied[7] == [0.6e9, 0.7e9] and st.bunch_population == 0.7e9
+    assert c.submit("population", 0.8e9).effective == c.frozen + 1  # queue empty: L = 0 now
+    with pytest.raises(ValueError):
+        c.set_latency(-1)
+
+
 def test_energy_offset_mode_is_a_request_of_its_own(machine):
     """The mode keeps the offset, an offset keeps the mode; both are tagged."""
     c = MachineControl(machine, 0)

@@ -586,12 +586,32 @@ def test_joint_state_positions_without_names_is_an_error(machine_run):
         assert st.level == level and text in st.message and kv["topic"] == cv.TOPIC_SETPOINT_NAMED, st
 
 
-def test_parameters_outside_their_ranges_are_refused(machine_run, tmp_path):
-    """At start (both nodes: exit 2 with the reason) and at run time (the
-    parameters are read only: refused with the reason, value kept)."""
+def _set_parameters(lis, node_name, **values):
+    """Set parameters through rclpy's parameter service client (no ros2cli
+    here; `ros2 param set` uses the same service) -> the SetParametersResult list."""
     from rclpy.parameter import Parameter
     from rclpy.parameter_client import AsyncParameterClient
 
+    client = AsyncParameterClient(lis.node, node_name)
+    assert client.wait_for_services(10.0)
+    result = client.set_parameters([Parameter(k, value=v) for k, v in values.items()])
+    lis.wait_for(result.done, 10, "the set_parameters answer")
+    return result.result().results
+
+
+def _get_parameter(lis, node_name, name):
+    from rclpy.parameter_client import AsyncParameterClient
+
+    client = AsyncParameterClient(lis.node, node_name)
+    got = client.get_parameters([name])
+    lis.wait_for(got.done, 10, "the get_parameters answer")
+    v = got.result().values[0]
+    return v.double_value if v.type == 3 else v.integer_value if v.type == 2 else v.string_value
+
+
+def test_parameters_outside_their_ranges_are_refused(machine_run, tmp_path):
+    """At start (both nodes: exit 2 with the reason) and at run time (refused
+    with the reason, value kept: outside its range, or read only)."""
     env = ros_helpers.base_env() | {"ROS_DOMAIN_ID": "0"}  # refused before any ROS traffic
     for exe, param, text in [("linac_sim", "rate_hz:=-5.0", "rate_hz out of range"),
                              ("dw_corrector", "gain:=2.0", "gain out of range")]:
@@ -600,15 +620,60 @@ def test_parameters_outside_their_ranges_are_refused(machine_run, tmp_path):
         assert p.returncode == 2 and "bad parameters" in p.stderr and text in p.stderr, (exe, p.stderr)
         assert "Traceback" not in p.stderr
     lis = machine_run["listener"]
-    client = AsyncParameterClient(lis.node, "linac_sim")
-    assert client.wait_for_services(10.0)
-    result = client.set_parameters([Parameter("rate_hz", value=5.0e6)])
-    lis.wait_for(result.done, 10, "the set_parameters answer")
-    answer = result.result().results[0]
-    assert not answer.successful and "read-only" in answer.reason, answer
-    got = client.get_parameters(["rate_hz"])
-    lis.wait_for(got.done, 10, "the get_parameters answer")
-    assert got.result().values[0].double_value == RATE_HZ
+    for values, text in [({"rate_hz": 5.0e6}, "out of range"), ({"latency_pulses": -1}, "out of range"),
+                         ({"bpm_resolution": 1.0}, "out of range"), ({"seed": 4}, "read-only"),
+                         ({"machine": "B"}, "read-only"), ({"rate_hz": "fast"}, "type")]:
+        answer = _set_parameters(lis, "linac_sim", **values)[0]
+        assert not answer.successful and text in answer.reason, (values, answer)
+    assert _get_parameter(lis, "linac_sim", "rate_hz") == RATE_HZ
+    assert _get_parameter(lis, "linac_sim", "seed") == SEED
+
+
+def _machine_status(lis):
+    """-> a function giving the machine's newest periodic status (key -> value), or None."""
+    def newest():
+        for a in reversed(lis.snapshot(cv.TOPIC_DIAGNOSTICS)):
+            for st in a.status:
+                if st.name == "linac_sim/machine" and st.message == "running":
+                    return {v.key: v.value for v in st.values}
+        return None
+    return newest
+
+
+def test_run_time_parameters_apply_between_pulses(machine_run, layout):
+    """rate_hz, latency_pulses, truth_profile_every and bpm_resolution change
+    while the machine runs (applied before the next pulse; layout and
+    configuration republished where they say the value), then go back."""
+    lis = machine_run["listener"]
+    try:
+        assert all(r.successful for r in _set_parameters(lis, "linac_sim", rate_hz=40.0, latency_pulses=0,
+                                                         bpm_resolution=0.0))
+        lis.wait_for(lambda: json.loads(lis.latest(cv.TOPIC_LAYOUT).data)["latency_pulses"] == 0, 10,
+                     "the layout with latency 0")
+        lay = json.loads(lis.latest(cv.TOPIC_LAYOUT).data)
+        assert lay["bpm_resolution"] == 0.0
+        doc = yaml.safe_load(lis.latest(cv.TOPIC_MACHINE_CONFIG).data)
+        assert doc["parameters"]["bpm_resolution"]["value"] == 0.0
+        assert "set by the linac_sim parameter" in doc["parameters"]["bpm_resolution"]["why"]
+        # latency 0: effective at the next pulse
+        n_acc = len(_accepted(lis, cv.TOPIC_SETPOINT_Y, 0))
+        rev0, _, _, y0 = _readback(lis)
+        lis.pubs["y"].publish(cv.float_multi_array(y0, "corrector"))
+        acc = lis.wait_for(lambda: _accepted(lis, cv.TOPIC_SETPOINT_Y, n_acc), 5, "accepted diagnostic")[0]
+        assert int(acc["effective_pulse"]) == int(acc["received_after_pulse"]) + 1
+        _wait_readback_rev(lis, rev0 + 1)
+        # noise-free readings: two pulses under one state read the same
+        _wait_pulses(lis, 3)
+        a, b = bpm_frames(lis, cv.TOPIC_BPM_Y)[-2:]
+        assert a.state == b.state and np.array_equal(a.readings, b.readings)
+        time.sleep(2.5)
+        st = lis.wait_for(_machine_status(lis), 5, "the machine status")
+        assert float(st["rate_hz_requested"]) == 40.0 and abs(float(st["pulse_rate_hz"]) - 40.0) < 6, st
+        assert _get_parameter(lis, "linac_sim", "rate_hz") == 40.0
+    finally:
+        assert all(r.successful for r in _set_parameters(lis, "linac_sim", rate_hz=RATE_HZ,
+                                                         latency_pulses=LATENCY, bpm_resolution=-1.0))
+    lis.wait_for(lambda: json.loads(lis.latest(cv.TOPIC_LAYOUT).data) == layout, 10, "the layout as before")
 
 
 def test_a_second_machine_is_refused_one_under_another_namespace_runs(machine_run):
