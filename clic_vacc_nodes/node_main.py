@@ -21,6 +21,7 @@ signal cannot turn a clean exit into a traceback.
 from __future__ import annotations
 
 import contextlib
+import os
 import sys
 from typing import Callable, Sequence
 
@@ -94,13 +95,32 @@ class Session:
         rclpy.try_shutdown()
 
 
+def limit_thread_pools():
+    """One thread per native pool (OpenBLAS/MKL, OpenMP) for the whole process.
+
+    The nodes share 2 cores with each other and with whatever else runs: a
+    BLAS call with two threads then waits for a thread that has no core
+    (spin-waiting), e.g. a 0.64 ms matrix product took 16 ms with two
+    OpenBLAS threads beside a busy process. Numba starts no threads here:
+    no kernel is parallel (kernels.py has no ``parallel=True``/``prange``),
+    so its pool is never launched; NUMBA_NUM_THREADS=1 is set anyway for
+    anything that might (read when numba's threading layer starts)."""
+    os.environ.setdefault("NUMBA_NUM_THREADS", "1")
+    import numpy  # noqa: F401 - load its BLAS, so the limit reaches it
+    from threadpoolctl import threadpool_limits
+
+    return threadpool_limits(limits=1)  # kept for the life of the process (-> the limiter)
+
+
 def run_main(name: str, argv: Sequence[str], body: Callable[[Session], int], *,
              own_signals: bool = False) -> int:
     """Init rclpy with argv, run body(session), shut down; -> exit status.
 
     own_signals: do not install rclpy's SIGINT/SIGTERM handlers (the body
     installs its own, e.g. dw_corrector's stop-after-this-step handler).
+    Native thread pools are limited to one thread first (`limit_thread_pools`).
     """
+    limit_thread_pools()
     rclpy.init(args=list(argv), signal_handler_options=SignalHandlerOptions.NO if own_signals
                else SignalHandlerOptions.ALL)
     session = Session(name)

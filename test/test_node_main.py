@@ -106,3 +106,22 @@ def test_dw_corrector_heartbeat_logs_counts_and_the_missed_pulse_rate(monkeypatc
     assert len(lines) >= 2, lines
     assert lines[0] == ("working on window 1/4: 120 pulses used, 300 elapsed, 0 discarded, "
                         "15 missed (5.00 % missed-pulse rate)")
+
+
+def test_nodes_run_with_one_thread_per_native_pool():
+    """The nodes share 2 cores (issue 9): BLAS/OpenMP pools limited to one
+    thread, and no numba kernel is parallel (its pool never starts)."""
+    import inspect
+
+    from threadpoolctl import threadpool_info
+
+    from clic_vacc import kernels
+    from clic_vacc_nodes.node_main import limit_thread_pools
+
+    limiter = limit_thread_pools()
+    try:
+        assert all(p["num_threads"] == 1 for p in threadpool_info()), threadpool_info()
+    finally:
+        limiter.restore_original_limits()
+    src = inspect.getsource(kernels)
+    assert "prange" not in src and "parallel=True" not in src
