@@ -5,12 +5,14 @@ CorrectionSettings (seed DW set-up). Offline: InProcessMachine +
 run_correction in this process. ROS: linac_sim and dw_corrector as separate
 processes (resolved like `ros2 run` from the colcon install when it is
 built, else `python -m`), on a private ROS domain (leased like the tests'
-domains, clic_vacc_nodes.node_processes, unless ROS_DOMAIN_ID is set), the machine free-running
-(rate_hz 0). Times are of the correction itself (machine start-up and the
-first tracking excluded on both sides); the ROS figure is dw_corrector's
-own elapsed_s from its summary.
+domains, clic_vacc_nodes.node_processes, unless ROS_DOMAIN_ID is set), the machine at
+--rate (rate_hz; 0 = free running). Times are of the correction itself
+(machine start-up and the first tracking excluded on both sides); the ROS
+figure is dw_corrector's own elapsed_s from its summary. Beside them: the
+beam time the same correction takes on the real machine at CLIC's 50 Hz
+(pulses used / 50 s).
 
-    python bench/dw_ros.py [--machine A] [--seed 1] [--latency 0] [--pulses 1]
+    python bench/dw_ros.py [--machine A] [--seed 1] [--latency 0] [--pulses 1] [--rate 250]
 
 Last line: ``dw_ros_s: <seconds>``.
 """
@@ -29,6 +31,14 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parent.parent
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
+
+
+# The machine's rate for the ROS run. Free running floods the corrector with
+# pulses it does not need (every one is decoded; at ~450 Hz on the full
+# linac it fell behind and missed a third of them, 6x slower than offline);
+# at a fixed rate the corrector follows every pulse and a request costs
+# about one pulse period.
+RATE_HZ = 250.0
 
 
 def command(exe: str, params: dict, args=()) -> list[str]:
@@ -106,7 +116,7 @@ def _ros(args, workdir: Path, env: dict):
     spin = threading.Thread(target=lambda: _spin(ex), daemon=True)
     spin.start()
     sim_log = open(workdir / "linac_sim.log", "w")
-    sim = subprocess.Popen(command("linac_sim", dict(machine=args.machine, seed=args.seed, rate_hz=0.0,
+    sim = subprocess.Popen(command("linac_sim", dict(machine=args.machine, seed=args.seed, rate_hz=float(args.rate),
                                                       latency_pulses=args.latency)),
                            env=env, cwd=workdir, stdout=sim_log, stderr=subprocess.STDOUT)
     dw = None
@@ -151,6 +161,8 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--latency", type=int, default=0, help="latency_pulses of the machine")
     ap.add_argument("--pulses", type=int, default=1, help="pulses per reading")
+    ap.add_argument("--rate", type=float, default=RATE_HZ,
+                    help=f"rate_hz of the machine (default {RATE_HZ:g}; 0 = free running)")
     ap.add_argument("--timeout", type=float, default=3600.0, help="give up on the ROS run after this [s]")
     ap.add_argument("--out", default=str(REPO / "out" / "bench" / "dw_ros"))
     args = ap.parse_args()
@@ -167,7 +179,10 @@ def main() -> int:
     print(f"ROS DW:     {t_ros:.1f} s ({wall:.1f} s with dw_corrector start-up), {summary['pulses_used']} pulses used, "
           f"{summary['pulses_elapsed']} machine pulses elapsed, final gamma eps_y {ros_ey:.3g} m rad "
           f"(status {summary['status']}; logs in {workdir})")
-    print(f"ratio ROS / offline: {t_ros / t_off:.2f}")
+    print(f"ratio ROS / offline: {t_ros / t_off:.2f} (machine at rate_hz {args.rate:g}; measured beside whatever "
+          f"else runs on the 2 cores, load average {os.getloadavg()[0]:.1f})")
+    print(f"beam time on the real machine at 50 Hz: offline {res.pulses_used / 50:.1f} s, "
+          f"ROS {summary['pulses_used'] / 50:.1f} s (pulses used / 50)")
     print(f"dw_offline_s: {t_off:.2f}")
     print(f"dw_ros_s: {t_ros:.2f}")
     return 0

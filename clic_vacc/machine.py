@@ -128,6 +128,7 @@ class Machine:
         self._design: DesignOptics | None = None
         self._mean_loss_per_particle: float | None = None
         self._repeat = None  # (key, noise-free result, final) of the last pulse (pulse())
+        self._resume = None  # tracking.Resume of the last full-line tracked pulse
 
     # ------------------------------------------------------------------ layout
     @property
@@ -327,8 +328,13 @@ class Machine:
         if tracked:
             # beam matrices depend only on the longitudinal condition (not on offsets,
             # kicks or losses): track them only for profiles, else take the cached ones
-            out, fin, _ = self._track(c, self._kx, self._ky, want_profile=profile,
-                                      upto_bpm=upto_bpm, track_sigma=profile)
+            if profile or force_tracking or upto_bpm is not None:
+                out, fin, _ = self._track(c, self._kx, self._ky, want_profile=profile,
+                                          upto_bpm=upto_bpm, track_sigma=profile)
+            else:  # from the last checkpoint upstream of the first changed kick (tracking.py)
+                lon, e0 = self.conditions.longitudinal(c)
+                out, fin, self._resume = self.tracker.track_resumed(lon, e0, self._kx, self._ky,
+                                                                    self.misalignment, self._resume)
             if np.all(fin.weight > 0.0):  # lost nothing: a reference for later linear pulses
                 self.conditions.remember(c, Reach.from_track(self._kx, self._ky, out.max_offset, upto_bpm))
             bx, by, trans = out.x[:n_read], out.y[:n_read], out.transmission[:n_read]

@@ -8,6 +8,8 @@ misalignments are arguments.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from . import kernels
@@ -19,6 +21,27 @@ from .lattice import Lattice, beam_loss_per_metre, rf_gain_per_metre
 from .optics import chain_strengths, kick_scales
 from .settings import Condition
 from .wakes import transverse_wake_matrix
+
+
+# A resumable track keeps the bunch after every CHECKPOINT_BPMS-th BPM.
+CHECKPOINT_BPMS = 48
+
+
+def _copy_state(b: kernels.BeamState) -> kernels.BeamState:
+    return kernels.BeamState(*(a.copy() for a in b))
+
+
+@dataclass
+class Resume:
+    """What a full-line track leaves for the next one under the same
+    longitudinal condition: its kicks [rad], BPM outputs and the bunch just
+    after each checkpoint BPM (None: not reached with these kicks)."""
+
+    lon: kernels.Longitudinal
+    kicks_x: np.ndarray
+    kicks_y: np.ndarray
+    out: kernels.BpmOut
+    states: list
 
 
 class Tracker:
@@ -99,3 +122,44 @@ class Tracker:
                                    bool(track_sigma or want_profile), bool(want_profile), bool(want_snap))
         kernels.track(arrays, mis, lon, kicks, beam, out, opt, snap)
         return out, beam, snap
+
+    def track_resumed(self, lon: kernels.Longitudinal, e0: np.ndarray, kicks_x, kicks_y, mis: Misalignment,
+                      prev: "Resume | None" = None) -> tuple[kernels.BpmOut, kernels.BeamState, Resume]:
+        """A full-line track (no profile, no beam matrices, the iris aperture)
+        that starts from the last checkpoint of `prev` (a track under the
+        same condition) before the first corrector whose kick changed: the
+        bunch up to there is the same, to the bit, as the kernel does the same
+        operations on the same numbers. -> (BpmOut, final BeamState, Resume
+        for the next one). A correction changes a window of correctors at a
+        time, so most of the line upstream of it is not tracked again."""
+        lat = self.lattice
+        cl = lat.compiled(self.cfg.wake_kicks)
+        kx = np.array(kicks_x, dtype=float)
+        ky = np.array(kicks_y, dtype=float)
+        marks = np.arange(CHECKPOINT_BPMS - 1, lat.n_bpms - 1, CHECKPOINT_BPMS)
+        stops = cl.bpm_action[marks] + 1  # the first action after each checkpoint BPM
+        first = 0  # checkpoints before this one are taken from prev
+        beam, start = None, 0
+        if prev is not None and prev.lon is lon:
+            changed = np.flatnonzero((kx != prev.kicks_x) | (ky != prev.kicks_y))
+            a0 = cl.quad_action[changed[0]] if changed.size else cl.arrays.action_type.size
+            first = int(np.searchsorted(stops, a0, side="right"))  # checkpoints entirely upstream of a0
+            while first > 0 and prev.states[first - 1] is None:
+                first -= 1
+            if first > 0:
+                beam, start = _copy_state(prev.states[first - 1]), int(stops[first - 1])
+        if beam is None:
+            first = 0
+            beam = self.initial_beam(e0)
+        out = kernels.BpmOut(*(a.copy() for a in prev.out)) if first > 0 else kernels.empty_bpm_out(lat.n_bpms)
+        states = list(prev.states[:first]) + [None] * (marks.size - first) if first > 0 else [None] * marks.size
+        kicks = kernels.Kicks(kx * lat.quad_energy, ky * lat.quad_energy)
+        opt = kernels.TrackOptions(start, self.cfg.iris_radius, False, False, False)
+        snap = np.zeros((1, 1))
+        for i in range(first, marks.size):
+            stop = int(stops[i])
+            kernels.track(cl.upto(stop), mis, lon, kicks, beam, out, opt._replace(start=start), snap)
+            states[i] = _copy_state(beam)
+            start = stop
+        kernels.track(cl.arrays, mis, lon, kicks, beam, out, opt._replace(start=start), snap)
+        return out, beam, Resume(lon, kx, ky, out, states)

@@ -193,3 +193,24 @@ def test_unchanged_settings_repeat_the_physics_with_fresh_noise(short_cfg):
     assert np.array_equal(m.pulse().truth.centroid_y, ref.truth.centroid_y)
     m.set_corrector_kicks(y=np.zeros(m.n_correctors))
     assert m.pulse().truth.emittance_y != first.truth.emittance_y
+
+
+def test_resumed_tracking_equals_a_full_track_to_the_bit(short_cfg):
+    """A tracked pulse starts from the last checkpoint upstream of the first
+    changed kick (tracking.Tracker.track_resumed): the same bits as tracking
+    the whole line (force_tracking), for changes anywhere, on a lossy machine."""
+    m = Machine(short_cfg.replace(bpm_resolution=0.0), seed=3)
+    n = m.n_correctors
+    ky = np.full(n, 9e-5)  # loses beam: every pulse tracked
+    rng = np.random.default_rng(0)
+    for q in [n - 1, n // 2, 0, n // 3, n // 3 + 1, n - 5]:
+        ky[q:q + 3] = rng.uniform(-9e-5, 9e-5, ky[q:q + 3].size)
+        m.set_corrector_kicks(x=np.full(n, 1e-6) if q == 0 else None, y=ky)
+        p = m.pulse()
+        ref = m.pulse(force_tracking=True)
+        assert p.tracked and not p.valid.all()
+        for a, b in [(p.bpm_y, ref.bpm_y), (p.bpm_x, ref.bpm_x), (p.truth.transmission, ref.truth.transmission)]:
+            np.testing.assert_array_equal(a, b)
+        np.testing.assert_array_equal([p.truth.emittance_x, p.truth.emittance_y],
+                                      [ref.truth.emittance_x, ref.truth.emittance_y])
+    assert m._resume.states[0] is not None  # the short line has checkpoints
