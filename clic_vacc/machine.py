@@ -39,6 +39,7 @@ from .tracking import Tracker
 
 MIN_TRANSMISSION = 0.5  # a BPM reading with less surviving charge is reported invalid
 MAX_CACHED_CONDITIONS = 8
+MAX_RESUMED_CONDITIONS = 4  # conditions whose last tracked bunch is kept for a resumed track
 
 
 @dataclass
@@ -128,7 +129,7 @@ class Machine:
         self._design: DesignOptics | None = None
         self._mean_loss_per_particle: float | None = None
         self._repeat = None  # (key, noise-free result, final) of the last pulse (pulse())
-        self._resume = None  # tracking.Resume of the last full-line tracked pulse
+        self._resume: dict = {}  # condition -> tracking.Resume of its last full-line tracked pulse
 
     # ------------------------------------------------------------------ layout
     @property
@@ -333,8 +334,11 @@ class Machine:
                                           upto_bpm=upto_bpm, track_sigma=profile)
             else:  # from the last checkpoint upstream of the first changed kick (tracking.py)
                 lon, e0 = self.conditions.longitudinal(c)
-                out, fin, self._resume = self.tracker.track_resumed(lon, e0, self._kx, self._ky,
-                                                                    self.misalignment, self._resume)
+                out, fin, resume = self.tracker.track_resumed(lon, e0, self._kx, self._ky, self.misalignment,
+                                                              self._resume.pop(c, None))
+                self._resume[c] = resume  # newest last; a correction alternates a few conditions
+                while len(self._resume) > MAX_RESUMED_CONDITIONS:
+                    del self._resume[next(iter(self._resume))]
             if np.all(fin.weight > 0.0):  # lost nothing: a reference for later linear pulses
                 self.conditions.remember(c, Reach.from_track(self._kx, self._ky, out.max_offset, upto_bpm))
             bx, by, trans = out.x[:n_read], out.y[:n_read], out.transmission[:n_read]

@@ -38,6 +38,8 @@ TOPIC_DIAGNOSTICS = "/diagnostics"
 TOPIC_TRUTH_EMITTANCE = "/clic/truth/emittance"
 TOPIC_TRUTH_PROFILE = "/clic/truth/emittance_profile"
 TOPIC_PROGRESS = "/clic/correction/progress"
+TOPIC_CLOCK = "/clock"  # machine time (rosgraph_msgs/Clock): relative like the clic topics, so /m2/clock under /m2
+TOPIC_REQUEST_ACK = "/clic/request_ack"
 TOPIC_SUMMARY = "/clic/correction/summary"
 
 
@@ -61,6 +63,11 @@ COMMAND_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
 DIAGNOSTICS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
                              reliability=ReliabilityPolicy.RELIABLE,
                              durability=DurabilityPolicy.VOLATILE)
+# /clock: reliable keep_last 1, so both best-effort (rclpy's time source,
+# rclcpp's ClockQoS) and reliable subscribers match.
+CLOCK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                       reliability=ReliabilityPolicy.RELIABLE,
+                       durability=DurabilityPolicy.VOLATILE)
 # Per-pulse streams (BPMs, truth): sensor-data style, best effort, volatile.
 # The publisher keeps 10 samples; a subscriber should ask for a deeper queue
 # (STREAM_SUB_DEPTH) so a burst of pulses while its callback thread is busy
@@ -73,6 +80,42 @@ STREAM_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=STREAM_PUB_DEPTH,
 STREAM_SUB_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=STREAM_SUB_DEPTH,
                             reliability=ReliabilityPolicy.BEST_EFFORT,
                             durability=DurabilityPolicy.VOLATILE)
+
+# -------------------------------------------------------------- machine time
+# At rate_hz 0 (free running) the machine clock still advances by the
+# period of CLIC's repetition rate per pulse: machine time is then the beam
+# time the same pulses take on the real machine.
+NOMINAL_RATE_HZ = 50.0
+
+
+class MachineTime:
+    """Machine time of pulse n [ns]: n / rate_hz s from 0, continued
+    monotonically when rate_hz changes (from the last pulse's time on);
+    at rate_hz 0, n / NOMINAL_RATE_HZ."""
+
+    def __init__(self, rate_hz: float):
+        self.base_pulse, self.base_ns = 0, 0
+        self.rate = self._effective(rate_hz)
+
+    @staticmethod
+    def _effective(rate_hz: float) -> float:
+        return float(rate_hz) if rate_hz > 0 else NOMINAL_RATE_HZ
+
+    def ns(self, pulse_id: int) -> int:
+        return self.base_ns + int(round((pulse_id - self.base_pulse) * 1e9 / self.rate))
+
+    def set_rate(self, rate_hz: float, last_pulse: int) -> None:
+        """A new rate from the pulse after `last_pulse` on."""
+        self.base_ns, self.base_pulse = self.ns(last_pulse), last_pulse
+        self.rate = self._effective(rate_hz)
+
+
+def clock_message(t_ns: int):
+    from builtin_interfaces.msg import Time
+    from rosgraph_msgs.msg import Clock
+
+    return Clock(clock=Time(sec=t_ns // 1_000_000_000, nanosec=t_ns % 1_000_000_000))
+
 
 # ------------------------------------------------------------- BPM messages
 # data = [pulse_id, stamp_sec, stamp_nanosec, bunch_population, energy_offset,

@@ -58,6 +58,7 @@ from rclpy.node import Node
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import SetParametersResult
 from sensor_msgs.msg import JointState
+from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Float64, Float64MultiArray, String
 
 from clic_vacc.settings import SettingError
@@ -204,6 +205,8 @@ class LinacSim(Node):
         self.pub_diag = pub(DiagnosticArray, cv.TOPIC_DIAGNOSTICS, cv.DIAGNOSTICS_QOS)
         self.pub_truth = pub(Float64MultiArray, cv.TOPIC_TRUTH_EMITTANCE, cv.STREAM_QOS)
         self.pub_profile = pub(Float64MultiArray, cv.TOPIC_TRUTH_PROFILE, cv.STREAM_QOS)
+        self.pub_clock = pub(Clock, cv.TOPIC_CLOCK, cv.CLOCK_QOS)
+        self.machine_time = cv.MachineTime(self.rate_hz)
 
         # subscriptions: validate and queue only
         def sub(msg_type, topic, to_request):
@@ -281,6 +284,7 @@ class LinacSim(Node):
         for name, value in changes.items():
             if name == "rate_hz":
                 self.rate_hz = float(value)
+                self.machine_time.set_rate(self.rate_hz, self.pulses)
             elif name == "truth_profile_every":
                 self.profile_every = int(value)
             elif name == "latency_pulses":
@@ -421,6 +425,7 @@ class LinacSim(Node):
         if p.pulse_id != prep.pulse_id:
             raise RuntimeError(f"pulse id mismatch: machine {p.pulse_id}, control {prep.pulse_id}")
         pid = prep.pulse_id
+        self.pub_clock.publish(cv.clock_message(self.machine_time.ns(pid)))  # before the pulse's messages
         stamp = self.get_clock().now().seconds_nanoseconds()
         self.pub_bpm_x.publish(cv.bpm_message(pid, stamp[0], stamp[1], st, p.bpm_x))
         self.pub_bpm_y.publish(cv.bpm_message(pid, stamp[0], stamp[1], st, p.bpm_y))

@@ -64,6 +64,7 @@ from typing import Any, Iterable, Optional, Sequence
 
 import rclpy
 import rclpy.utilities
+from rclpy.clock import Clock, ClockType
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.topic_or_service_is_hidden import topic_or_service_is_hidden
@@ -171,11 +172,15 @@ class McapRecorder(Node):
         self._warned: set[str] = set()
         self.get_logger().info(f"recording to {self.path}")
         self._discover()  # at once: topics already up are not delayed a period
-        self._discovery_timer = self.create_timer(discovery_period_s, self._discover)
+        # Housekeeping runs on the steady clock: with use_sim_time the node's
+        # clock follows /clock, which stops with the machine (and runs 20x
+        # faster than wall time for a free-running machine).
+        steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self._discovery_timer = self.create_timer(discovery_period_s, self._discover, clock=steady)
         # Also flushes when messages stop coming (writer flushes only on write).
         if flush_interval_s:
             self._flush_timer = self.create_timer(
-                min(flush_interval_s, FLUSH_TIMER_PERIOD_S), self._writer.flush_if_due)
+                min(flush_interval_s, FLUSH_TIMER_PERIOD_S), self._writer.flush_if_due, clock=steady)
 
     # -- public ----------------------------------------------------------
     @property

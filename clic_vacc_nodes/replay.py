@@ -1,6 +1,6 @@
 """Replay an MCAP log: ``ros2 bag play`` for clic_vacc logs::
 
-    replay run.mcap [--rate 1.0] [--topics /a /b] [--loop] [--wait-subscribers 5]
+    replay run.mcap [--rate 1.0] [--topics /a /b] [--loop] [--wait-subscribers 5] [--clock]
 
 * Every topic is republished with the QoS its publishers offered when it was
   recorded (channel metadata ``offered_qos_profiles``), adapted like rosbag2
@@ -13,6 +13,11 @@
   ``--rate``; ``--rate 0`` publishes as fast as possible.
 * Works on a log cut short by a crash (everything up to its last complete
   chunk is played).
+* ``--clock`` (like ``ros2 bag play --clock``): publishes /clock
+  (rosgraph_msgs/Clock) with the log time of each message just before it,
+  so nodes with ``use_sim_time:=true`` run on the recorded time (a log of a
+  recorder with use_sim_time: the machine time). A /clock recorded in the
+  log is then not replayed (one clock source).
 * Exits at the end (or loops with ``--loop``); SIGINT/SIGTERM stop it.
 """
 from __future__ import annotations
@@ -58,7 +63,7 @@ class McapReplayer(Node):
 
     def __init__(self, path: str, *, rate: float = 1.0, topics: Optional[Iterable[str]] = None,
                  queue_depth: int = ros_qos.DEFAULT_HISTORY_DEPTH,
-                 node_name: str = "mcap_replay", **node_kwargs):
+                 node_name: str = "mcap_replay", clock: bool = False, **node_kwargs):
         super().__init__(node_name, **node_kwargs)
         if rate < 0:
             raise ValueError(f"rate must be >= 0, got {rate}")
@@ -67,9 +72,20 @@ class McapReplayer(Node):
         self.topics = None if topics is None else {self.resolve_topic_name(t) for t in topics}
         self.published = 0
         self._publishers_by_topic: dict[str, object] = {}
+        self._clock = None
+        if clock:
+            from rosgraph_msgs.msg import Clock
+
+            from clic_vacc_nodes.conversions import CLOCK_QOS
+
+            self._clock = self.create_publisher(Clock, "/clock", CLOCK_QOS)
+        self._clock_ns = None  # last /clock published
         summary = log_summary(path)
         for topic, info in sorted(summary.topics.items()):
             if self.topics is not None and topic not in self.topics:
+                continue
+            if clock and topic == "/clock":
+                self.get_logger().info("not replaying the recorded /clock: --clock publishes the log times")
                 continue
             try:
                 msg_type = ros_schema.import_message_type(info.type_name)
@@ -129,6 +145,11 @@ class McapReplayer(Node):
                     time.sleep(min(left, _MAX_SLEEP_S))
                 if not self.context.ok():
                     break
+            if self._clock is not None and (self._clock_ns is None or msg.log_time_ns > self._clock_ns):
+                from clic_vacc_nodes.conversions import clock_message
+
+                self._clock.publish(clock_message(msg.log_time_ns))
+                self._clock_ns = msg.log_time_ns
             self._publishers_by_topic[msg.topic].publish(msg.data)
             n += 1
         self.published += n
@@ -163,6 +184,9 @@ def _parse_args(argv: Sequence[str]) -> argparse.Namespace:
                          "to have a subscriber")
     ap.add_argument("--queue-depth", type=int, default=ros_qos.DEFAULT_HISTORY_DEPTH,
                     help="publisher history depth (default 10, as rosbag2)")
+    ap.add_argument("--clock", action="store_true",
+                    help="publish /clock from the log times (as ros2 bag play --clock), for nodes "
+                         "with use_sim_time:=true")
     ap.add_argument("--linger", type=float, default=1.0, metavar="SECONDS",
                     help="at the end, wait up to this long for reliable subscribers to "
                          "acknowledge everything (default 1.0)")
@@ -183,7 +207,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
 
     def body(session) -> int:
         node = session.add(McapReplayer(args.log, rate=args.rate, topics=args.topics,
-                                        queue_depth=args.queue_depth), spin=False)
+                                        queue_depth=args.queue_depth, clock=args.clock), spin=False)
         if args.wait_subscribers > 0:
             node.wait_for_subscribers(args.wait_subscribers)
         while node.context.ok():

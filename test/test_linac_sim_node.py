@@ -36,6 +36,7 @@ from rclpy.context import Context  # noqa: E402
 from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 from rclpy.signals import SignalHandlerOptions  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus  # noqa: E402
+from rosgraph_msgs.msg import Clock  # noqa: E402
 from sensor_msgs.msg import JointState  # noqa: E402
 from std_msgs.msg import Float64, Float64MultiArray, String  # noqa: E402
 
@@ -182,6 +183,7 @@ ALL_MACHINE_TOPICS = [
     (cv.TOPIC_TRUTH_EMITTANCE, Float64MultiArray, cv.STREAM_SUB_QOS),
     (cv.TOPIC_TRUTH_PROFILE, Float64MultiArray, cv.STREAM_SUB_QOS),
     (cv.TOPIC_DIAGNOSTICS, DiagnosticArray, cv.DIAGNOSTICS_QOS),
+    (cv.TOPIC_CLOCK, Clock, cv.CLOCK_QOS),
 ]
 CORRECTION_TOPICS = [(cv.TOPIC_SUMMARY, String, cv.LATCHED_QOS), (cv.TOPIC_PROGRESS, String, cv.COMMAND_QOS)]
 
@@ -382,6 +384,32 @@ def _accepted(lis, topic, after_count):
             if st.level == DiagnosticStatus.OK and st.name == "linac_sim/input" and kv.get("topic") == topic:
                 out.append(kv)
     return out[after_count:]
+
+
+def test_machine_time_of_pulse_n_is_n_over_the_rate():
+    """Pulse n at n / rate_hz s; a rate change continues from the last pulse's
+    time; at rate 0 (free running) the CLIC 50 Hz period per pulse."""
+    t = cv.MachineTime(100.0)
+    assert [t.ns(n) for n in (0, 1, 250)] == [0, 10_000_000, 2_500_000_000]
+    t.set_rate(0.0, 250)  # free running from pulse 251 on
+    assert t.ns(251) == 2_500_000_000 + 20_000_000 and t.ns(300) == 2_500_000_000 + 50 * 20_000_000
+    t.set_rate(1000.0, 300)
+    assert t.ns(301) - t.ns(300) == 1_000_000
+    msg = cv.clock_message(t.ns(301))
+    assert msg.clock.sec * 1_000_000_000 + msg.clock.nanosec == t.ns(301)
+
+
+def test_clock_is_the_machine_time_of_the_pulses(machine_run):
+    """/clock (rosgraph_msgs/Clock) carries pulse n's machine time n / rate_hz,
+    published just before the pulse's BPM messages."""
+    lis = machine_run["listener"]
+    _wait_pulses(lis, 5)
+    clocks = [m.clock.sec * 1_000_000_000 + m.clock.nanosec for m in lis.snapshot(cv.TOPIC_CLOCK)]
+    period = int(1e9 / RATE_HZ)
+    assert len(clocks) > 5 and all(t % period == 0 for t in clocks), clocks[:5]
+    assert all(b > a for a, b in zip(clocks, clocks[1:]))
+    newest = max(f.pulse_id for f in bpm_frames(lis, cv.TOPIC_BPM_Y))
+    assert newest * period <= clocks[-1] <= (newest + 20) * period
 
 
 def test_setpoint_takes_effect_after_latency(machine_run, layout):

@@ -213,4 +213,4 @@ def test_resumed_tracking_equals_a_full_track_to_the_bit(short_cfg):
             np.testing.assert_array_equal(a, b)
         np.testing.assert_array_equal([p.truth.emittance_x, p.truth.emittance_y],
                                       [ref.truth.emittance_x, ref.truth.emittance_y])
-    assert m._resume.states[0] is not None  # the short line has checkpoints
+    assert m._resume[m.condition].states[0] is not None  # the short line has checkpoints

@@ -274,7 +274,8 @@ def test_mcap_log_decodes(noisy_run):
 
 
 def test_dw_over_ros_without_noise_equals_offline(exact_machine, machine_yaml):
-    out = run_corrector(exact_machine, {})
+    """Also: dw_corrector on the machine's time (use_sim_time, /clock from linac_sim)."""
+    out = run_corrector(exact_machine, {"use_sim_time": True})
     assert out["rc"] == 0, out["log"][-4000:]
     s = out["summary"]
     assert s["status"] == "done"

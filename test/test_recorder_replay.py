@@ -597,3 +597,69 @@ def test_recorder_process_late_publisher_window(tmp_path, isolated_ros_env):
           f"its publisher")
     assert late_s <= LATE_WINDOW_S, out
     assert window_ms <= LATE_WINDOW_S * 1e3 and progress == list(range(20)), out
+
+
+def test_sim_time_record_and_replay_with_clock(tmp_path, ros_context):
+    """use_sim_time: the recorder logs each message at the machine time of
+    /clock (rosgraph_msgs/Clock, as linac_sim publishes it); replay --clock
+    publishes /clock from those log times (as ros2 bag play --clock), and a
+    use_sim_time node follows it."""
+    import threading
+
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from std_msgs.msg import Float64MultiArray
+    from rclpy.parameter import Parameter
+    from rosgraph_msgs.msg import Clock
+
+    from clic_vacc_nodes import conversions as cv
+    from clic_vacc_nodes.recorder import McapRecorder
+    from clic_vacc_nodes.replay import McapReplayer
+
+    sim = [Parameter("use_sim_time", value=True)]
+    talker = rclpy.create_node("talker", context=ros_context)
+    clock_pub = talker.create_publisher(Clock, "/clock", cv.CLOCK_QOS)
+    pub = talker.create_publisher(Float64MultiArray, BPM, _qos("bpm"))
+    path = str(tmp_path / "sim.mcap")
+    rec = McapRecorder(path, topics=[BPM, "/clock"], context=ros_context, parameter_overrides=sim)
+    executor = SingleThreadedExecutor(context=ros_context)
+    for n in (rec, talker):
+        executor.add_node(n)
+    times = cv.MachineTime(50.0)
+    try:
+        _spin_until(executor, lambda: pub.get_subscription_count() > 0 and
+                    clock_pub.get_subscription_count() >= 2, 10, "match")  # recorder + its time source
+        time.sleep(0.2)
+        for pid in range(1, 6):
+            clock_pub.publish(cv.clock_message(times.ns(pid)))
+            _spin_until(executor, lambda: rec.get_clock().now().nanoseconds == times.ns(pid), 5, "sim time")
+            pub.publish(_bpm_msg(pid))
+            _spin_until(executor, lambda: rec.message_count >= 2 * pid, 5, "recorded")
+    finally:
+        executor.shutdown()
+        rec.destroy_node()
+    logged = [(m.topic, m.log_time_ns) for m in read_log(path)]
+    assert [t for topic, t in logged if topic == BPM] == [times.ns(p) for p in range(1, 6)]  # 20 ms apart
+
+    # replay --clock: /clock from the log times, the recorded /clock not replayed
+    follower = rclpy.create_node("follower", context=ros_context, parameter_overrides=sim)
+    seen, clocks = [], []
+    follower.create_subscription(Float64MultiArray, BPM, lambda m: seen.append(m.data[0]), _qos("bpm", depth=100))
+    follower.create_subscription(Clock, "/clock", lambda m: clocks.append(
+        m.clock.sec * 1_000_000_000 + m.clock.nanosec), cv.CLOCK_QOS)
+    player = McapReplayer(path, rate=1.0, clock=True, context=ros_context)
+    assert player.replay_topics == [BPM]
+    executor = SingleThreadedExecutor(context=ros_context)
+    executor.add_node(follower)
+    try:
+        _spin_until(executor, lambda: player.wait_for_subscribers(0.1), 10, "replay subscribers")
+        threading.Thread(target=player.play, daemon=True).start()
+        _spin_until(executor, lambda: len(seen) == 5 and len(clocks) == 5, 10, "replayed messages")
+        _spin_until(executor, lambda: follower.get_clock().now().nanoseconds == times.ns(5), 5,
+                    "the follower on the replayed time")
+    finally:
+        executor.shutdown()
+        player.destroy_node()
+        follower.destroy_node()
+        talker.destroy_node()
+    assert clocks == [times.ns(p) for p in range(1, 6)] and seen == [1.0, 2.0, 3.0, 4.0, 5.0]
