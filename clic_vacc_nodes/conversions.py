@@ -63,6 +63,11 @@ COMMAND_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
 DIAGNOSTICS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
                              reliability=ReliabilityPolicy.RELIABLE,
                              durability=DurabilityPolicy.VOLATILE)
+# /clic/request_ack: one message per request, reliable; deep enough for a
+# burst of requests (a consumer that needs every ack keeps up or asks deeper).
+ACK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
+                     reliability=ReliabilityPolicy.RELIABLE,
+                     durability=DurabilityPolicy.VOLATILE)
 # /clock: reliable keep_last 1, so both best-effort (rclpy's time source,
 # rclcpp's ClockQoS) and reliable subscribers match.
 CLOCK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,

@@ -45,6 +45,7 @@ parameters, 3 another machine on these topics.
 """
 from __future__ import annotations
 
+import json
 import sys
 import threading
 import time
@@ -206,6 +207,9 @@ class LinacSim(Node):
         self.pub_truth = pub(Float64MultiArray, cv.TOPIC_TRUTH_EMITTANCE, cv.STREAM_QOS)
         self.pub_profile = pub(Float64MultiArray, cv.TOPIC_TRUTH_PROFILE, cv.STREAM_QOS)
         self.pub_clock = pub(Clock, cv.TOPIC_CLOCK, cv.CLOCK_QOS)
+        self.pub_ack = pub(String, cv.TOPIC_REQUEST_ACK, cv.ACK_QOS)
+        self._ack_lock = threading.Lock()
+        self._rejections_since_status: list[str] = []  # for the requests status
         self.machine_time = cv.MachineTime(self.rate_hz)
 
         # subscriptions: validate and queue only
@@ -370,22 +374,37 @@ class LinacSim(Node):
 
     # ------------------------------------------------------------ diagnostics
     def _diag(self, level: bytes, name: str, message: str, values: dict) -> None:
+        self._diag_array([(level, name, message, values)])
+
+    def _diag_array(self, statuses) -> None:
+        """One DiagnosticArray of (level, name, message, values) statuses."""
         msg = DiagnosticArray()
         msg.header.stamp = self.get_clock().now().to_msg()
-        msg.status.append(DiagnosticStatus(
-            level=level, name=name, message=message, hardware_id=self.hardware_id,
-            values=[KeyValue(key=str(k), value=str(v)) for k, v in values.items()]))
+        for level, name, message, values in statuses:
+            msg.status.append(DiagnosticStatus(
+                level=level, name=name, message=message, hardware_id=self.hardware_id,
+                values=[KeyValue(key=str(k), value=str(v)) for k, v in values.items()]))
         with self._diag_lock:
             self.pub_diag.publish(msg)
+
+    def _ack(self, topic: str, accepted: bool, reason: str, value: Any, after: int, effective: int | None = None,
+             level: str = "OK", stage: str = "arrival") -> None:
+        """One acknowledgement on /clic/request_ack (msg_docs/topics.md)."""
+        doc = {"topic": topic, "accepted": accepted, "level": level, "reason": reason, "stage": stage,
+               "received_after_pulse": after, "effective_pulse": effective, "value": self._value_text(value)}
+        with self._ack_lock:
+            if not accepted:
+                self._rejections_since_status.append(f"{topic}: {reason}")
+            self.pub_ack.publish(String(data=json.dumps(doc)))
 
     @staticmethod
     def _value_text(value: Any) -> str:
         text = repr(value.tolist() if isinstance(value, np.ndarray) else value)
         return text if len(text) <= 200 else text[:197] + "..."
 
-    def _reject(self, topic: str, reason: str, value: Any, after: int, level=DiagnosticStatus.ERROR) -> None:
-        self._diag(level, f"{NODE_NAME}/input", reason,
-                   {"topic": topic, "value": self._value_text(value), "received_after_pulse": after})
+    def _reject(self, topic: str, reason: str, value: Any, after: int, level: str = "ERROR",
+                stage: str = "arrival") -> None:
+        self._ack(topic, False, reason, value, after, level=level, stage=stage)
         self.get_logger().warning(f"rejected {topic}: {reason}")
 
     # --------------------------------------------------------------- inputs
@@ -396,13 +415,12 @@ class LinacSim(Node):
         try:
             ch = self.control.submit(kind, value, topic)
         except SettingError as exc:
-            level = DiagnosticStatus.WARN if isinstance(exc, EmptyRequest) else DiagnosticStatus.ERROR
+            level = "WARN" if isinstance(exc, EmptyRequest) else "ERROR"
             shown = dict(zip(value[0], value[1].tolist())) if kind == "named" else value
             self._reject(topic, str(exc), shown, self.control.frozen, level)
             return
-        self._diag(DiagnosticStatus.OK, f"{NODE_NAME}/input", f"accepted, effective at pulse {ch.effective}",
-                   {"topic": topic, "value": self._value_text(ch.value), "received_after_pulse": ch.received_after,
-                    "effective_pulse": ch.effective})
+        self._ack(topic, True, f"accepted, effective at pulse {ch.effective}", ch.value, ch.received_after,
+                  ch.effective)
 
     # ---------------------------------------------------------------- pulses
     def _publish_readback(self) -> None:
@@ -410,7 +428,7 @@ class LinacSim(Node):
 
     def _before_pulse(self, prep) -> None:
         for ch, reason in prep.rejected:
-            self._reject(ch.source, reason, ch.value, prep.pulse_id - 1)
+            self._reject(ch.source, reason, ch.value, prep.pulse_id - 1, stage="application")
         if prep.corrector_changed:
             self._publish_readback()  # just before the first pulse under the new kicks
 
@@ -446,15 +464,35 @@ class LinacSim(Node):
         self._last_status_t, self._last_status_pulse, self._last_status_missed = now, self.pulses, self.missed_slots
         c = self.control
         s = c.state()
-        self._diag(DiagnosticStatus.OK, f"{NODE_NAME}/machine", "running", {
-            "pulse_id": self.pulses, "pulse_rate_hz": f"{rate:.1f}", "rate_hz_requested": self.rate_hz,
-            "missed_pulses": self.missed_slots, "corrector_revision": s.corrector_revision,
-            "bunch_population": s.bunch_population, "energy_offset": s.energy_offset,
-            "energy_offset_mode": s.energy_offset_mode, "rf_scale": s.rf_scale,
-            "quad_scale_f": s.quad_scale_f, "quad_scale_d": s.quad_scale_d, "latency_pulses": self.latency,
-            "pending_changes": c.pending(), "accepted_total": c.accepted, "rejected_total": c.rejected,
-            "models_pending": self.machine.conditions.pending(), "started_at_ns": self._started_ns,
-            "bpm_topic": self.bpm_topics[0]})
+        OK, WARN = DiagnosticStatus.OK, DiagnosticStatus.WARN
+        with self._ack_lock:
+            rejections, self._rejections_since_status = self._rejections_since_status, []
+        pending_models = self.machine.conditions.pending()
+        rate_text = f"{rate:.1f} Hz" + (f" of {self.rate_hz:g} Hz requested" if self.rate_hz else " (free running)")
+        # one status per component, all in one array (as diagnostic aggregators expect)
+        self._diag_array([
+            (OK, f"{NODE_NAME}/machine", "running", {
+                "pulse_id": self.pulses, "pulse_rate_hz": f"{rate:.1f}", "rate_hz_requested": self.rate_hz,
+                "missed_pulses": self.missed_slots, "corrector_revision": s.corrector_revision,
+                "bunch_population": s.bunch_population, "energy_offset": s.energy_offset,
+                "energy_offset_mode": s.energy_offset_mode, "rf_scale": s.rf_scale,
+                "quad_scale_f": s.quad_scale_f, "quad_scale_d": s.quad_scale_d, "latency_pulses": self.latency,
+                "pending_changes": c.pending(), "accepted_total": c.accepted, "rejected_total": c.rejected,
+                "models_pending": pending_models, "started_at_ns": self._started_ns,
+                "bpm_topic": self.bpm_topics[0]}),
+            (WARN if missed else OK, f"{NODE_NAME}/pulse_loop",
+             (f"missed {missed} pulse slots: " if missed else "") + rate_text, {
+                 "pulse_rate_hz": f"{rate:.1f}", "rate_hz_requested": self.rate_hz, "missed_pulses": self.missed_slots,
+                 "missed_last_period": missed, "machine_time_s": f"{self.machine_time.ns(self.pulses) * 1e-9:.6f}"}),
+            (OK, f"{NODE_NAME}/model_builder",
+             f"{pending_models} linear model(s) waiting or building" if pending_models else "idle", {
+                 "models_pending": pending_models, "models_built": self.machine.conditions.builds}),
+            (WARN if rejections else OK, f"{NODE_NAME}/requests",
+             f"{len(rejections)} rejected in the last period, last: {rejections[-1]}" if rejections else
+             "no rejection in the last period", {
+                 "accepted_total": c.accepted, "rejected_total": c.rejected, "pending_changes": c.pending(),
+                 "ack_topic": self.resolve_topic_name(cv.node_topic(cv.TOPIC_REQUEST_ACK))}),
+        ])
         if missed:
             self.get_logger().warning(
                 f"missed {missed} pulse slots in the last {dt:.1f} s: {rate:.1f} Hz of {self.rate_hz:g} Hz "

@@ -18,7 +18,7 @@ diagnostics. Every blocking call waits for proof from the machine itself:
 The matching itself is ROS-free (`clic_vacc.control.PulseMatcher`); this
 module adds the topics, the graph checks and the waits. A wait ends with:
 
-* `SettingError`: the machine rejected one of our requests (/diagnostics);
+* `SettingError`: the machine rejected one of our requests (its acknowledgement on /clic/request_ack);
 * `ForeignChange`: the machine changed in a way we did not ask for, named:
   a condition or corrector change by someone else (state tags, readback
   kicks not ours), the corrector revision jumping or going back, pulse ids
@@ -127,7 +127,7 @@ class RosMachine(MachineInterface):
                                              cv.TOPIC_ENERGY_OFFSET, cv.TOPIC_ENERGY_OFFSET_MODE,
                                              cv.TOPIC_QUAD_SCALING, cv.TOPIC_LAYOUT,
                                              cv.TOPIC_MACHINE_CONFIG, cv.TOPIC_READBACK, cv.TOPIC_BPM_X,
-                                             cv.TOPIC_BPM_Y, cv.TOPIC_DIAGNOSTICS)}
+                                             cv.TOPIC_BPM_Y, cv.TOPIC_DIAGNOSTICS, cv.TOPIC_REQUEST_ACK)}
         self.topics = {k: node.resolve_topic_name(v) for k, v in t.items()}
         # request topics: an acceptance on them we did not cause is a foreign change of this kind
         self._foreign_kind = {self.topics[k]: FOREIGN_CORRECTOR for k in (cv.TOPIC_SETPOINT_X, cv.TOPIC_SETPOINT_Y)}
@@ -148,7 +148,7 @@ class RosMachine(MachineInterface):
                                  cv.STREAM_SUB_QOS)
         node.create_subscription(Float64MultiArray, t[cv.TOPIC_BPM_Y], lambda m: self._on_bpm(m, "y"),
                                  cv.STREAM_SUB_QOS)
-        node.create_subscription(DiagnosticArray, t[cv.TOPIC_DIAGNOSTICS], self._on_diag, cv.DIAGNOSTICS_QOS)
+        node.create_subscription(String, t[cv.TOPIC_REQUEST_ACK], self._on_ack, cv.ACK_QOS)
 
         self._executor = None
         self._thread = None
@@ -256,34 +256,33 @@ class RosMachine(MachineInterface):
             self._last_msg_t = time.monotonic()
             self._cond.notify_all()
 
-    def _on_diag(self, msg: DiagnosticArray):
-        """The machine's rejections (for the waits) and its acceptances: one
-        more request accepted on a topic than we sent there is someone
-        else's, even if ours overrides it before any pulse shows it."""
+    def _on_ack(self, msg: String):
+        """The machine's acknowledgements (/clic/request_ack): its rejections
+        (for the waits) and its acceptances: one more request accepted on a
+        topic than we sent there is someone else's, even if ours overrides it
+        before any pulse shows it."""
         now = time.monotonic()
-        for st in msg.status:
-            if not st.name.startswith("linac_sim"):
-                continue
-            kv = {v.key: v.value for v in st.values}
-            topic = kv.get("topic", "")
-            if st.level == DiagnosticStatus.OK and topic in self._foreign_kind:
-                with self._cond:
-                    if not self._connected or int(kv.get("received_after_pulse", -1)) < self._connect_pulse:
-                        continue  # before our time
-                    self._accepted[topic] += 1
-                    if self._accepted[topic] > self._sent[topic]:
-                        self.matcher.report(self._foreign_kind[topic], (
-                            f"a request on {topic} that we did not send ({kv.get('value', '?')}) was accepted by the "
-                            f"machine, effective at pulse {kv.get('effective_pulse', '?')}: someone else is changing "
-                            f"the machine ({self._foreign_kind[topic]})"))
-                    self._cond.notify_all()
-                continue
-            if st.level < DiagnosticStatus.ERROR:
-                continue
-            with self._cond:
-                self._rejections.append((now, kv.get("topic", ""), st.message))
+        try:
+            ack = json.loads(msg.data)
+            topic = str(ack.get("topic", ""))
+            accepted = bool(ack["accepted"])
+            after = int(ack.get("received_after_pulse", -1))
+        except (ValueError, KeyError, TypeError):
+            return
+        with self._cond:
+            if accepted and topic in self._foreign_kind:
+                if not self._connected or after < self._connect_pulse:
+                    return  # before our time
+                self._accepted[topic] += 1
+                if self._accepted[topic] > self._sent[topic]:
+                    self.matcher.report(self._foreign_kind[topic], (
+                        f"a request on {topic} that we did not send ({ack.get('value', '?')}) was accepted by the "
+                        f"machine, effective at pulse {ack.get('effective_pulse', '?')}: someone else is changing "
+                        f"the machine ({self._foreign_kind[topic]})"))
+            elif not accepted and ack.get("level") == "ERROR":
+                self._rejections.append((now, topic, str(ack.get("reason", ""))))
                 del self._rejections[:-100]
-                self._cond.notify_all()
+            self._cond.notify_all()
 
     def _report(self, level: bytes, message: str, **values) -> None:
         msg = DiagnosticArray()

@@ -184,6 +184,7 @@ ALL_MACHINE_TOPICS = [
     (cv.TOPIC_TRUTH_PROFILE, Float64MultiArray, cv.STREAM_SUB_QOS),
     (cv.TOPIC_DIAGNOSTICS, DiagnosticArray, cv.DIAGNOSTICS_QOS),
     (cv.TOPIC_CLOCK, Clock, cv.CLOCK_QOS),
+    (cv.TOPIC_REQUEST_ACK, String, cv.ACK_QOS),
 ]
 CORRECTION_TOPICS = [(cv.TOPIC_SUMMARY, String, cv.LATCHED_QOS), (cv.TOPIC_PROGRESS, String, cv.COMMAND_QOS)]
 
@@ -375,15 +376,14 @@ def test_truth_topics(machine_run, layout):
     assert p[n] == pytest.approx(e[2], rel=0.05) and p[2 * n] == pytest.approx(e[1], rel=0.05)
 
 
+def _acks(lis):
+    """Every acknowledgement (/clic/request_ack JSON) received, oldest first."""
+    return [json.loads(m.data) for m in lis.snapshot(cv.TOPIC_REQUEST_ACK)]
+
+
 def _accepted(lis, topic, after_count):
-    """The 'accepted' diagnostics for `topic` beyond the first after_count."""
-    out = []
-    for arr in lis.snapshot(cv.TOPIC_DIAGNOSTICS):
-        for st in arr.status:
-            kv = {v.key: v.value for v in st.values}
-            if st.level == DiagnosticStatus.OK and st.name == "linac_sim/input" and kv.get("topic") == topic:
-                out.append(kv)
-    return out[after_count:]
+    """The acceptances of requests on `topic` beyond the first after_count."""
+    return [a for a in _acks(lis) if a["accepted"] and a["topic"] == topic][after_count:]
 
 
 def test_machine_time_of_pulse_n_is_n_over_the_rate():
@@ -529,12 +529,37 @@ def _bad_inputs(layout):
 
 
 def _errors(lis):
-    out = []
-    for arr in lis.snapshot(cv.TOPIC_DIAGNOSTICS):
-        for st in arr.status:
-            if st.level == DiagnosticStatus.ERROR and st.name == "linac_sim/input":
-                out.append((st.message, {v.key: v.value for v in st.values}))
-    return out
+    """(reason, ack) of every rejection with level ERROR."""
+    return [(a["reason"], a) for a in _acks(lis) if not a["accepted"] and a["level"] == "ERROR"]
+
+
+def test_acks_on_their_own_topic_and_one_status_per_component(machine_run, layout):
+    """Every request is acknowledged on /clic/request_ack (topic, accepted,
+    reason, the pulse it applies at); /diagnostics carries only the periodic
+    health, one DiagnosticStatus per component with the machine's hardware_id."""
+    lis = machine_run["listener"]
+    n0 = len(_acks(lis))
+    lis.pubs["delta"].publish(Float64(data=0.5))  # beyond |delta| <= 0.1
+    lis.pubs["delta"].publish(Float64(data=0.0))  # the current value: accepted
+    bad, good = lis.wait_for(lambda: (lambda a: a if len(a) >= 2 else None)(_acks(lis)[n0:]), 10, "two acks")
+    assert bad["topic"] == good["topic"] == cv.TOPIC_ENERGY_OFFSET
+    assert not bad["accepted"] and bad["level"] == "ERROR" and "0.5" in bad["reason"]
+    assert bad["effective_pulse"] is None and bad["stage"] == "arrival"
+    assert good["accepted"] and good["effective_pulse"] == good["received_after_pulse"] + 1 + LATENCY
+    assert good["reason"] == f"accepted, effective at pulse {good['effective_pulse']}"
+    time.sleep(1.2)
+
+    def periodic():
+        arrays = [a for a in lis.snapshot(cv.TOPIC_DIAGNOSTICS) if any(s.name == "linac_sim/machine" for s in a.status)]
+        return arrays[-1] if arrays else None
+    arr = lis.wait_for(periodic, 5, "the periodic status")
+    names = [st.name for st in arr.status]
+    assert names == ["linac_sim/machine", "linac_sim/pulse_loop", "linac_sim/model_builder", "linac_sim/requests"]
+    assert {st.hardware_id for st in arr.status} == {f"clic_vacc/{yaml.safe_load(lis.latest(cv.TOPIC_MACHINE_CONFIG).data)['machine']}"}
+    req = {v.key: v.value for v in arr.status[3].values}
+    assert int(req["rejected_total"]) >= 1 and req["ack_topic"] == cv.TOPIC_REQUEST_ACK
+    # no per-request status on /diagnostics any more
+    assert not any(st.name == "linac_sim/input" for a in lis.snapshot(cv.TOPIC_DIAGNOSTICS) for st in a.status)
 
 
 def test_bad_inputs_rejected_state_kept(machine_run, layout):
@@ -604,14 +629,15 @@ def test_joint_state_positions_without_names_is_an_error(machine_run):
     """Contract: a JointState with positions but no names is an ERROR; only
     an empty one (nothing asked) is a WARN."""
     lis = machine_run["listener"]
-    for names, pos, level, text in [([], [1e-6, 2e-6], DiagnosticStatus.ERROR, "2 positions but no names"),
-                                    ([], [], DiagnosticStatus.WARN, "empty setpoint")]:
-        n0 = len(_diag_statuses(lis, "linac_sim/input"))
+    for names, pos, level, text in [([], [1e-6, 2e-6], "ERROR", "2 positions but no names"),
+                                    ([], [], "WARN", "empty setpoint")]:
+        n0 = len(_acks(lis))
         js = JointState()
         js.name, js.position = names, pos
         lis.pubs["named"].publish(js)
-        st, kv = lis.wait_for(lambda: _diag_statuses(lis, "linac_sim/input")[n0:], 10, "a rejection")[0]
-        assert st.level == level and text in st.message and kv["topic"] == cv.TOPIC_SETPOINT_NAMED, st
+        ack = lis.wait_for(lambda: _acks(lis)[n0:], 10, "a rejection")[0]
+        assert not ack["accepted"] and ack["level"] == level and text in ack["reason"], ack
+        assert ack["topic"] == cv.TOPIC_SETPOINT_NAMED and ack["effective_pulse"] is None, ack
 
 
 def _set_parameters(lis, node_name, **values):
