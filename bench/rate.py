@@ -12,9 +12,10 @@ come from the machine's own 1 s status on /diagnostics (pulse_id,
 missed_pulses).
 
 1. uncorrected, free running (rate_hz 0, no corrector): pulses per second;
-2. one DW pass from the uncorrected machine, free running: time, pulses
-   used (and the beam time they would take at 50 Hz); the machine is then
-   corrected, and free running is measured again (no corrector);
+2. one DW pass from the uncorrected machine at bench/dw_ros.py's rate
+   (250 Hz): time, pulses used (and the beam time they would take at
+   50 Hz); the machine is then corrected, and free running is measured
+   again (no corrector);
 3. with dw_corrector correcting over and over (passes 1000, so the kicks
    change every few pulses), the highest rate held for --window-s (60 s;
    less with --window-s for a quick look): 50 Hz first, then doubling
@@ -42,7 +43,7 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from dw_ros import command  # noqa: E402
+from dw_ros import RATE_HZ as DW_RATE_HZ, command  # noqa: E402
 from clic_vacc_nodes.node_processes import private_domain, stop_process  # noqa: E402
 
 
@@ -200,13 +201,15 @@ def main() -> int:
             free_unc = bench.measure(args.free_s)
             print(f"uncorrected, free running: {fmt(free_unc)}", flush=True)
 
+            bench.set_rate(DW_RATE_HZ)
             t0 = time.monotonic()
             start("dw_pass", command("dw_corrector", dict(passes=1, timeout_s=60.0, linger_s=1.0)))
             rc = procs["dw_pass"].wait(3600)
             dw_s = time.monotonic() - t0
             bench.wait(lambda: bench.summary is not None, 10)
             s = bench.summary or {}
-            print(f"DW pass (free running, recorder and extra subscriber on): exit {rc}, {s.get('elapsed_s', 0):.1f} s "
+            bench.set_rate(0.0)
+            print(f"DW pass (rate_hz {DW_RATE_HZ:g}, recorder and extra subscriber on): exit {rc}, {s.get('elapsed_s', 0):.1f} s "
                   f"({dw_s:.1f} s with start-up), {s.get('pulses_used')} pulses used "
                   f"(= {s.get('pulses_used', 0) / 50:.1f} s of beam time at 50 Hz), "
                   f"{s.get('pulses_elapsed')} machine pulses elapsed", flush=True)

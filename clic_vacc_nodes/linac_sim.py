@@ -46,6 +46,7 @@ parameters, 3 another machine on these topics.
 from __future__ import annotations
 
 import json
+import math
 import sys
 import threading
 import time
@@ -69,6 +70,10 @@ from clic_vacc_nodes.node_main import NodeExit, run_main, split_args
 NODE_NAME = "linac_sim"
 STATUS_PERIOD_S = 1.0  # periodic OK status and readback republish
 LINGER_S = 0.5  # after max_pulses: keep serving so reliable messages get out
+# At a fixed rate, how late the pulse schedule may run before slots are
+# skipped: a slow pulse (a tracked one under load) is made up by the next
+# ones, so the rate holds on average; /clock carries every pulse's slot time.
+MAX_LAG_S = 0.2
 # At start, watch the graph this long (from node creation, beside the machine
 # build) for another machine before claiming the topics: Fast DDS discovery
 # on localhost took 0 to 2.7 s here (a missed initial announcement waits for
@@ -515,8 +520,7 @@ class LinacSim(Node):
                 if self.rate_hz != rate:  # at start, or rate_hz changed: a new schedule from now
                     rate = self.rate_hz
                     period = 1.0 / rate if rate > 0 else 0.0
-                    next_pulse = t_start = time.monotonic()
-                    pulses0, missed0 = self.pulses, self.missed_slots
+                    next_pulse = time.monotonic()
                 now = time.monotonic()
                 if now >= next_status:
                     self._status()
@@ -530,11 +534,15 @@ class LinacSim(Node):
                     # the GIL now, not after the 5 ms switch interval
                     time.sleep(0)
                 else:
-                    # fixed rate; after a stall, restart the schedule rather than burst
-                    # (the slots it skipped count as missed pulses)
-                    next_pulse = max(next_pulse + period, time.monotonic() - period)
-                    slots = int((time.monotonic() - t_start) / period)  # slots due before this instant
-                    self.missed_slots = max(self.missed_slots, missed0 + slots - (self.pulses - pulses0))
+                    # fixed rate on a fixed grid of slots: after a slow pulse the
+                    # machine catches up the slots it is late by, up to MAX_LAG_S;
+                    # slots further back are skipped and count as missed pulses
+                    next_pulse += period
+                    floor = time.monotonic() - MAX_LAG_S
+                    if next_pulse < floor:
+                        skip = math.ceil((floor - next_pulse) / period)
+                        self.missed_slots += skip
+                        next_pulse += skip * period
                 if self.max_pulses and self.pulses >= self.max_pulses:
                     self._status()
                     break

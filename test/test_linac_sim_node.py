@@ -880,6 +880,26 @@ def test_ros_machine_names_foreign_correctors_second_publisher_and_node_name(mac
         op.close()
 
 
+def test_a_missed_rate_is_reported(tmp_path):
+    """A rate the machine cannot make (a fully tracked profile every pulse at
+    5 kHz): WARN on linac_sim/pulse_loop with the slots missed, the machine
+    status counts them, and the log says so every period."""
+    machine_yaml = write_short_machine(tmp_path)
+    params = dict(machine=str(machine_yaml), seed=SEED, rate_hz=5000.0, truth_profile_every=1)
+    with running_machine(tmp_path, params, [(cv.TOPIC_DIAGNOSTICS, DiagnosticArray, cv.DIAGNOSTICS_QOS)]) as run:
+        lis = run["listener"]
+
+        def warned():
+            return [st for st, _ in _diag_statuses(lis, "linac_sim/pulse_loop", DiagnosticStatus.WARN)]
+        st = lis.wait_for(warned, 15, "a pulse_loop warning")[0]
+        kv = {v.key: v.value for v in st.values}
+        assert st.message.startswith("missed ") and "of 5000 Hz requested" in st.message, st.message
+        assert int(kv["missed_pulses"]) > 0 and float(kv["pulse_rate_hz"]) < 5000
+        machine = _diag_statuses(lis, "linac_sim/machine", DiagnosticStatus.OK)[-1][1]
+        assert int(machine["missed_pulses"]) > 0
+        lis.wait_for(lambda: "pulse slots in the last" in run["proc"].log_path.read_text(), 10, "the log warning")
+
+
 def test_flood_of_new_conditions_never_stalls_the_pulse_loop(tmp_path):
     """Issue 8: a new beam condition used to stall the pulse loop while its
     linear model was built (~2.7 s on the full linac). 20 distinct bunch
