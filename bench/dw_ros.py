@@ -148,6 +148,14 @@ def _ros(args, workdir: Path, env: dict):
     return summary, wall
 
 
+def machine_arguments(doc: str) -> argparse.ArgumentParser:
+    """A bench's parser with --machine (default A) and --seed (default 1)."""
+    ap = argparse.ArgumentParser(description=doc.split("\n")[0])
+    ap.add_argument("--machine", default="A")
+    ap.add_argument("--seed", type=int, default=1)
+    return ap
+
+
 def _spin(ex):
     try:
         ex.spin()
@@ -156,9 +164,7 @@ def _spin(ex):
 
 
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--machine", default="A")
-    ap.add_argument("--seed", type=int, default=1)
+    ap = machine_arguments(__doc__)
     ap.add_argument("--latency", type=int, default=0, help="latency_pulses of the machine")
     ap.add_argument("--pulses", type=int, default=1, help="pulses per reading")
     ap.add_argument("--rate", type=float, default=RATE_HZ,

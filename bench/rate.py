@@ -29,13 +29,9 @@ Last line: ``sustained_hz: <highest rate held>``.
 """
 from __future__ import annotations
 
-import argparse
-import json
 import os
-import subprocess
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 
@@ -43,70 +39,33 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from dw_ros import RATE_HZ as DW_RATE_HZ, command  # noqa: E402
+from dw_ros import RATE_HZ as DW_RATE_HZ, command, machine_arguments  # noqa: E402
+from soak import Processes, Watcher  # noqa: E402
 from clic_vacc_nodes.node_processes import private_domain, stop_process  # noqa: E402
 
 
-class Bench:
-    """The bench's node: machine status, correction summary, the extra BPM subscriber, parameters."""
+class Bench(Watcher):
+    """The bench's node (soak.Watcher: machine status, correction summary) plus
+    the extra BPM subscriber and the parameter client."""
 
     def __init__(self, domain_id: int):
-        import rclpy
-        from rclpy.context import Context
-        from rclpy.executors import SingleThreadedExecutor
-        from rclpy.signals import SignalHandlerOptions
-        from diagnostic_msgs.msg import DiagnosticArray
-        from std_msgs.msg import Float64MultiArray, String
+        from std_msgs.msg import Float64MultiArray
 
         from clic_vacc_nodes import conversions as cv
 
-        self.rclpy, self.cv, self.ctx = rclpy, cv, Context()
-        rclpy.init(context=self.ctx, domain_id=domain_id, signal_handler_options=SignalHandlerOptions.NO)
-        self.node = rclpy.create_node("rate_bench", context=self.ctx)
-        self.cond = threading.Condition()
-        self.status: dict = {}
-        self.status_t = 0.0
-        self.summary = None
+        self.cv = cv
         self.received = {"x": 0, "y": 0}
         self.last_id = {"x": 0, "y": 0}
-        self.node.create_subscription(DiagnosticArray, cv.TOPIC_DIAGNOSTICS, self._on_diag, cv.DIAGNOSTICS_QOS)
-        self.node.create_subscription(String, cv.TOPIC_SUMMARY, self._on_summary, cv.LATCHED_QOS)
+        super().__init__(domain_id, node_name="rate_bench")
         for plane, topic in (("x", cv.TOPIC_BPM_X), ("y", cv.TOPIC_BPM_Y)):
             self.node.create_subscription(Float64MultiArray, topic, lambda m, p=plane: self._on_bpm(m, p),
                                           cv.STREAM_SUB_QOS)
-        self.ex = SingleThreadedExecutor(context=self.ctx)
-        self.ex.add_node(self.node)
-        self.thread = threading.Thread(target=self._spin, daemon=True)
-        self.thread.start()
-
-    def _spin(self):
-        try:
-            self.ex.spin()
-        except Exception:  # noqa: BLE001 - shut down
-            pass
-
-    def _on_diag(self, msg):
-        for st in msg.status:
-            if st.name == "linac_sim/machine" and st.message == "running":
-                with self.cond:
-                    self.status = {v.key: v.value for v in st.values}
-                    self.status_t = time.monotonic()
-                    self.cond.notify_all()
-
-    def _on_summary(self, msg):
-        with self.cond:
-            self.summary = json.loads(msg.data)
-            self.cond.notify_all()
 
     def _on_bpm(self, msg, plane):
         f = self.cv.decode_bpm(msg)  # what any consumer does with a reading
         with self.cond:
             self.received[plane] += 1
             self.last_id[plane] = f.pulse_id
-
-    def wait(self, predicate, timeout: float) -> bool:
-        with self.cond:
-            return self.cond.wait_for(predicate, timeout)
 
     def set_rate(self, rate_hz: float) -> None:
         from rclpy.parameter import Parameter
@@ -141,11 +100,6 @@ class Bench:
         return dict(seconds=dt, pulses=pulses, rate=pulses / dt, missed=int(b["missed_pulses"]) - int(a["missed_pulses"]),
                     subscriber_fraction=rx / max(2 * pulses, 1))
 
-    def close(self):
-        self.ex.shutdown(timeout_sec=1.0)
-        self.node.destroy_node()
-        self.rclpy.try_shutdown(context=self.ctx)
-
 
 def held(m: dict, rate: float) -> bool:
     return m["pulses"] >= 0.99 * rate * m["seconds"] and m["missed"] <= 0.01 * rate * m["seconds"]
@@ -157,9 +111,7 @@ def fmt(m: dict) -> str:
 
 
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--machine", default="A")
-    ap.add_argument("--seed", type=int, default=1)
+    ap = machine_arguments(__doc__)
     ap.add_argument("--window-s", type=float, default=60.0, help="how long a rate must hold (default 60)")
     ap.add_argument("--free-s", type=float, default=10.0, help="free-running measurements (default 10)")
     ap.add_argument("--bisect", type=int, default=2, help="bisection steps after the first missed rate")
@@ -175,12 +127,8 @@ def main() -> int:
     with private_domain() as env:
         env["PYTHONUNBUFFERED"] = "1"
         env["ROS_LOG_DIR"] = str(workdir / "ros_log")
-        procs: dict[str, subprocess.Popen] = {}
-        logs = {}
-
-        def start(name, cmd):
-            logs[name] = open(workdir / f"{name}.log", "w")
-            procs[name] = subprocess.Popen(cmd, env=env, cwd=workdir, stdout=logs[name], stderr=subprocess.STDOUT)
+        started = Processes(workdir, env)
+        procs, logs, start = started.procs, started.logs, started.start
 
         def alive():
             dead = {n: p.returncode for n, p in procs.items() if p.poll() is not None and n != "dw_pass"}

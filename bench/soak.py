@@ -70,10 +70,25 @@ def machine_file(args, workdir: Path) -> str:
     return str(path)
 
 
+class Processes:
+    """Node processes of a bench, each logging to <workdir>/<name>.log."""
+
+    def __init__(self, workdir: Path, env: dict):
+        self.workdir, self.env = workdir, env
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.logs: dict = {}
+
+    def start(self, name: str, cmd: list[str]) -> subprocess.Popen:
+        self.logs[name] = open(self.workdir / f"{name}.log", "w")
+        self.procs[name] = subprocess.Popen(cmd, env=self.env, cwd=self.workdir, stdout=self.logs[name],
+                                            stderr=subprocess.STDOUT)
+        return self.procs[name]
+
+
 class Watcher:
     """The bench's own node: the machine's status and the correction summary."""
 
-    def __init__(self, domain_id: int):
+    def __init__(self, domain_id: int, node_name: str = "soak_bench"):
         import rclpy
         from rclpy.context import Context
         from rclpy.executors import SingleThreadedExecutor
@@ -85,7 +100,8 @@ class Watcher:
 
         self.rclpy, self.ctx = rclpy, Context()
         rclpy.init(context=self.ctx, domain_id=domain_id, signal_handler_options=SignalHandlerOptions.NO)
-        self.node = rclpy.create_node("soak_bench", context=self.ctx)
+        self.node = rclpy.create_node(node_name, context=self.ctx)
+        self.status_t = 0.0  # monotonic time of the last status
         self.cond = threading.Condition()
         self.status: dict = {}
         self.summary = None
@@ -107,6 +123,7 @@ class Watcher:
             if st.name == "linac_sim/machine" and st.message == "running":
                 with self.cond:
                     self.status = {v.key: v.value for v in st.values}
+                    self.status_t = time.monotonic()
                     self.cond.notify_all()
 
     def _on_summary(self, msg):
@@ -166,13 +183,8 @@ def main() -> int:
     with private_domain() as env:
         env["PYTHONUNBUFFERED"] = "1"
         env["ROS_LOG_DIR"] = str(workdir / "ros_log")
-        procs: dict[str, subprocess.Popen] = {}
-        logs = {}
-
-        def start(name, cmd):
-            logs[name] = open(workdir / f"{name}.log", "w")
-            procs[name] = subprocess.Popen(cmd, env=env, cwd=workdir, stdout=logs[name], stderr=subprocess.STDOUT)
-
+        started = Processes(workdir, env)
+        procs, logs, start = started.procs, started.logs, started.start
         watcher = Watcher(int(env["ROS_DOMAIN_ID"]))
         samples = []
         try:

@@ -63,16 +63,19 @@ COMMAND_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
 DIAGNOSTICS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
                              reliability=ReliabilityPolicy.RELIABLE,
                              durability=DurabilityPolicy.VOLATILE)
+
+
+def reliable_volatile_qos(depth: int) -> QoSProfile:
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=int(depth), reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.VOLATILE)
+
+
 # /clic/request_ack: one message per request, reliable; deep enough for a
 # burst of requests (a consumer that needs every ack keeps up or asks deeper).
-ACK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
-                     reliability=ReliabilityPolicy.RELIABLE,
-                     durability=DurabilityPolicy.VOLATILE)
+ACK_QOS = reliable_volatile_qos(100)
 # /clock: reliable keep_last 1, so both best-effort (rclpy's time source,
 # rclcpp's ClockQoS) and reliable subscribers match.
-CLOCK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
-                       reliability=ReliabilityPolicy.RELIABLE,
-                       durability=DurabilityPolicy.VOLATILE)
+CLOCK_QOS = reliable_volatile_qos(1)
 # Per-pulse streams (BPMs, truth): sensor-data style, best effort, volatile.
 # The publisher keeps 10 samples; a subscriber should ask for a deeper queue
 # (STREAM_SUB_DEPTH) so a burst of pulses while its callback thread is busy
