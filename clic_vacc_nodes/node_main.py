@@ -78,7 +78,15 @@ class Session:
     def spin(self, until: Callable[[], bool] | None = None, period_s: float = 0.1) -> None:
         """Spin until the context shuts down (a signal), or until() is true."""
         while rclpy.ok() and not (until is not None and until()):
-            self.executor.spin_once(timeout_sec=period_s)
+            try:
+                self.executor.spin_once(timeout_sec=period_s)
+            except Exception:  # noqa: BLE001
+                if rclpy.ok():
+                    raise
+                # a signal shut the context down between rclpy's check and the wait set
+                # (RCLError "failed to initialize wait set"): the same clean stop as
+                # ExternalShutdownException
+                raise ExternalShutdownException() from None
 
     def _finish(self) -> None:
         try:
