@@ -17,9 +17,15 @@ contract is msg_docs/topics.md. In short:
   (`clic_vacc.control.MachineControl`, the same control system the
   in-process machine uses); the applied kicks are echoed on
   /clic/corrector/readback;
-* rejects bad input (NaN/inf, wrong length, beyond limits, negative charge,
-  unknown names) with the reason on /diagnostics, keeping its last good
+* acknowledges every request on /clic/request_ack: accepted with the pulse
+  it applies at, or rejected (NaN/inf, wrong length, beyond limits,
+  negative charge, unknown names) with the reason, keeping its last good
   state, and keeps running;
+* publishes the machine time on /clock (pulse n at n / rate_hz s; 1/50 s
+  per pulse when free running) and its health on /diagnostics every second,
+  one status per component (machine, pulse_loop, model_builder, requests);
+* rate_hz, latency_pulses, truth_profile_every and bpm_resolution can be
+  set at run time (`ros2 param set`), applied between two pulses;
 * refuses to share its topics: at start it exits (status 3) if another node
   publishes on its BPM topics or another node has its name (it watches the
   graph for ``startup_check_s`` before publishing, and, as discovery can be
