@@ -17,9 +17,15 @@ contract is msg_docs/topics.md. In short:
   (`clic_vacc.control.MachineControl`, the same control system the
   in-process machine uses); the applied kicks are echoed on
   /clic/corrector/readback;
-* rejects bad input (NaN/inf, wrong length, beyond limits, negative charge,
-  unknown names) with the reason on /diagnostics, keeping its last good
+* acknowledges every request on /clic/request_ack: accepted with the pulse
+  it applies at, or rejected (NaN/inf, wrong length, beyond limits,
+  negative charge, unknown names) with the reason, keeping its last good
   state, and keeps running;
+* publishes the machine time on /clock (pulse n at n / rate_hz s; 1/50 s
+  per pulse when free running) and its health on /diagnostics every second,
+  one status per component (machine, pulse_loop, model_builder, requests);
+* rate_hz, latency_pulses, truth_profile_every and bpm_resolution can be
+  set at run time (`ros2 param set`), applied between two pulses;
 * refuses to share its topics: at start it exits (status 3) if another node
   publishes on its BPM topics or another node has its name (it watches the
   graph for ``startup_check_s`` before publishing, and, as discovery can be
@@ -45,6 +51,8 @@ parameters, 3 another machine on these topics.
 """
 from __future__ import annotations
 
+import json
+import math
 import sys
 import threading
 import time
@@ -56,7 +64,9 @@ import yaml
 import rclpy
 from rclpy.node import Node
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rcl_interfaces.msg import SetParametersResult
 from sensor_msgs.msg import JointState
+from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Float64, Float64MultiArray, String
 
 from clic_vacc.settings import SettingError
@@ -66,6 +76,10 @@ from clic_vacc_nodes.node_main import NodeExit, run_main, split_args
 NODE_NAME = "linac_sim"
 STATUS_PERIOD_S = 1.0  # periodic OK status and readback republish
 LINGER_S = 0.5  # after max_pulses: keep serving so reliable messages get out
+# At a fixed rate, how late the pulse schedule may run before slots are
+# skipped: a slow pulse (a tracked one under load) is made up by the next
+# ones, so the rate holds on average; /clock carries every pulse's slot time.
+MAX_LAG_S = 0.2
 # At start, watch the graph this long (from node creation, beside the machine
 # build) for another machine before claiming the topics: Fast DDS discovery
 # on localhost took 0 to 2.7 s here (a missed initial announcement waits for
@@ -83,8 +97,10 @@ MACHINE_TOPICS = (cv.TOPIC_MACHINE_CONFIG, cv.TOPIC_LAYOUT, cv.TOPIC_BPM_X, cv.T
                   cv.TOPIC_SETPOINT_NAMED, cv.TOPIC_POPULATION, cv.TOPIC_ENERGY_OFFSET, cv.TOPIC_ENERGY_OFFSET_MODE,
                   cv.TOPIC_QUAD_SCALING)
 
-# name -> (default, description, range (lo, hi) or None). Declared up front,
-# read only (restart the node to change them), listed by --help.
+# name -> (default, description, range (lo, hi) or None). Declared up front
+# with their ranges, listed by --help. RUNTIME ones may be changed while the
+# node runs (`ros2 param set`; applied between two pulses), the others are
+# read only (restart the node to change them).
 PARAMETERS: dict[str, tuple[Any, str, tuple | None]] = {
     "machine": ("A", "machine configuration: 'A', 'B', 'C' (shipped) or a path to a machine YAML file", None),
     "seed": (0, "misalignment seed (10 um rms Gaussian offsets of quadrupoles, structures, BPMs); "
@@ -105,10 +121,14 @@ PARAMETERS: dict[str, tuple[Any, str, tuple | None]] = {
 }
 
 
+RUNTIME_PARAMETERS = ("rate_hz", "latency_pulses", "truth_profile_every", "bpm_resolution")
+
+
 def usage() -> str:
     return cv.parameter_usage(
         NODE_NAME, ["Virtual CLIC main linac (ROS 2 node); topics documented in msg_docs/topics.md."],
-        [(name, default, text, rng) for name, (default, text, rng) in PARAMETERS.items()])
+        [(name, default, text + (" (can be changed at run time)" if name in RUNTIME_PARAMETERS else ""), rng)
+         for name, (default, text, rng) in PARAMETERS.items()])
 
 
 def resolve_machine_file(machine: str) -> str:
@@ -129,11 +149,12 @@ class LinacSim(Node):
         super().__init__(NODE_NAME, **node_kwargs)
         t_node = time.monotonic()  # discovery of the graph runs from here, beside the machine build
         from clic_vacc.config import parse_machine_document
-        from clic_vacc.control import MachineControl, machine_layout
+        from clic_vacc.control import MachineControl
         from clic_vacc.machine import Machine
 
         for name, (default, _, _) in PARAMETERS.items():
-            self.declare_parameter(name, default, cv.parameter_descriptor(name, *PARAMETERS[name]))
+            self.declare_parameter(name, default, cv.parameter_descriptor(
+                name, *PARAMETERS[name], read_only=name not in RUNTIME_PARAMETERS))
         p = {name: self.get_parameter(name).value for name in PARAMETERS}
         self.params = p
         self.latency = int(p["latency_pulses"])
@@ -153,14 +174,10 @@ class LinacSim(Node):
         self.machine = Machine(cfg, seed=int(p["seed"]), misalignment=p["misalignment_file"] or None,
                                bpm_resolution=resolution, background_builds=True)
         self.control = MachineControl(self.machine, self.latency)
-        if resolution is not None:
-            entry = doc["parameters"]["bpm_resolution"]
-            entry["value"] = resolution
-            entry["why"] = f"set by the {NODE_NAME} parameter bpm_resolution"
-        # The design configuration only: the YAML has no seed and no offsets.
-        self.config_text = yaml.safe_dump(doc, sort_keys=False)
-        # Layout exactly as the in-process interface reports it.
-        self.layout = machine_layout(self.machine)
+        self._doc = doc
+        self._file_resolution = dict(doc["parameters"]["bpm_resolution"])  # the machine file's entry
+        self._resolution_set = resolution is not None
+        self._describe()
         self.n_bpms, self.n_corr = self.layout.n_bpms, self.layout.n_correctors
         self.hardware_id = f"clic_vacc/{cfg.name}"
 
@@ -171,6 +188,9 @@ class LinacSim(Node):
                            f"another namespace (--ros-args -r __ns:=/other)", EXIT_TOPICS_TAKEN)
 
         self._diag_lock = threading.Lock()
+        self._param_lock = threading.Lock()
+        self._param_pending: dict[str, Any] = {}  # accepted run-time changes, applied before the next pulse
+        self._wake = threading.Event()  # a parameter change or a stop: end the wait for the next pulse slot
         self._stop = threading.Event()
         self.done = threading.Event()  # pulse thread finished (max_pulses, error or stop)
         self._thread: threading.Thread | None = None
@@ -197,6 +217,11 @@ class LinacSim(Node):
         self.pub_diag = pub(DiagnosticArray, cv.TOPIC_DIAGNOSTICS, cv.DIAGNOSTICS_QOS)
         self.pub_truth = pub(Float64MultiArray, cv.TOPIC_TRUTH_EMITTANCE, cv.STREAM_QOS)
         self.pub_profile = pub(Float64MultiArray, cv.TOPIC_TRUTH_PROFILE, cv.STREAM_QOS)
+        self.pub_clock = pub(Clock, cv.TOPIC_CLOCK, cv.CLOCK_QOS)
+        self.pub_ack = pub(String, cv.TOPIC_REQUEST_ACK, cv.ACK_QOS)
+        self._ack_lock = threading.Lock()
+        self._rejections_since_status: list[str] = []  # for the requests status
+        self.machine_time = cv.MachineTime(self.rate_hz)
 
         # subscriptions: validate and queue only
         def sub(msg_type, topic, to_request):
@@ -216,13 +241,81 @@ class LinacSim(Node):
         self._status_sub = self.create_subscription(DiagnosticArray, cv.TOPIC_DIAGNOSTICS, self._on_status,
                                                     cv.DIAGNOSTICS_QOS)
 
-        self.pub_config.publish(String(data=self.config_text))
-        self.pub_layout.publish(String(data=cv.layout_json(self.layout, self.latency)))
+        self._publish_description()
         self._publish_readback()
+        self.add_on_set_parameters_callback(self._on_set_parameters)
         self.get_logger().info(
             f"machine {cfg.name} ({path}): {self.n_bpms} BPMs, {self.n_corr} correctors, "
             f"{self.layout.bpm_s[-1]:.1f} m; rate {self.rate_hz:g} Hz (0 = free running), "
             f"latency {self.latency} pulses; topics under {self.bpm_topics[0].rsplit('/bpm/', 1)[0]}/")
+
+    # ------------------------------------------------------------ parameters
+    def _describe(self) -> None:
+        """The design configuration (the YAML has no seed and no offsets; an
+        overridden bpm_resolution says so) and the layout, exactly as the
+        in-process interface reports it."""
+        from clic_vacc.control import machine_layout
+
+        doc = self._doc
+        entry = doc["parameters"]["bpm_resolution"] = dict(self._file_resolution)
+        if self._resolution_set:
+            entry["value"] = self.machine.bpm_resolution
+            entry["why"] = f"set by the {NODE_NAME} parameter bpm_resolution"
+        self.config_text = yaml.safe_dump(doc, sort_keys=False)
+        self.layout = machine_layout(self.machine)
+
+    def _publish_description(self) -> None:
+        self.pub_config.publish(String(data=self.config_text))
+        self.pub_layout.publish(String(data=cv.layout_json(self.layout, self.latency)))
+
+    def _on_set_parameters(self, params) -> SetParametersResult:
+        """`ros2 param set`: rclpy has refused read-only parameters, wrong types
+        and values outside the declared ranges already (with its reason);
+        the run-time ones are queued here and applied between two pulses."""
+        changes = {}
+        for prm in params:
+            if prm.name not in RUNTIME_PARAMETERS:
+                return SetParametersResult(successful=False, reason=(
+                    f"{prm.name} cannot change at run time (restart {NODE_NAME}); run-time parameters: "
+                    f"{', '.join(RUNTIME_PARAMETERS)}"))
+            lo, hi = PARAMETERS[prm.name][2]
+            if not lo <= prm.value <= hi:  # rclpy checks too; never trust a NaN
+                return SetParametersResult(successful=False, reason=f"{prm.name} {prm.value!r} outside [{lo}, {hi}]")
+            changes[prm.name] = prm.value
+        with self._param_lock:
+            self._param_pending.update(changes)
+        self._wake.set()
+        if self._thread is None:  # not pulsing (yet): nothing to wait for
+            self._apply_parameters()
+        return SetParametersResult(successful=True, reason="applied before the next pulse")
+
+    def _apply_parameters(self) -> None:
+        """Apply accepted run-time parameter changes (between two pulses)."""
+        with self._param_lock:
+            changes, self._param_pending = self._param_pending, {}
+        if not changes:
+            return
+        describe = False
+        for name, value in changes.items():
+            if name == "rate_hz":
+                self.rate_hz = float(value)
+                self.machine_time.set_rate(self.rate_hz, self.pulses)
+            elif name == "truth_profile_every":
+                self.profile_every = int(value)
+            elif name == "latency_pulses":
+                self.latency = int(value)
+                self.control.set_latency(self.latency)
+                describe = True
+            elif name == "bpm_resolution":
+                v = float(value)
+                self._resolution_set = v >= 0
+                self.machine.bpm_resolution = v if v >= 0 else self.machine.cfg.bpm_resolution
+                describe = True
+            self.params[name] = value
+        if describe:
+            self._describe()
+            self._publish_description()
+        self.get_logger().info("parameters changed: " + ", ".join(f"{k}={v!r}" for k, v in changes.items()))
 
     # ------------------------------------------------------------ the graph
     def _others(self, own_publishers: int) -> str:
@@ -285,28 +378,44 @@ class LinacSim(Node):
 
     def stop(self, timeout: float = 5.0) -> None:
         self._stop.set()
+        self._wake.set()
         if self._thread is not None:
             self._thread.join(timeout)
         self.machine.conditions.close()
 
     # ------------------------------------------------------------ diagnostics
     def _diag(self, level: bytes, name: str, message: str, values: dict) -> None:
+        self._diag_array([(level, name, message, values)])
+
+    def _diag_array(self, statuses) -> None:
+        """One DiagnosticArray of (level, name, message, values) statuses."""
         msg = DiagnosticArray()
         msg.header.stamp = self.get_clock().now().to_msg()
-        msg.status.append(DiagnosticStatus(
-            level=level, name=name, message=message, hardware_id=self.hardware_id,
-            values=[KeyValue(key=str(k), value=str(v)) for k, v in values.items()]))
+        for level, name, message, values in statuses:
+            msg.status.append(DiagnosticStatus(
+                level=level, name=name, message=message, hardware_id=self.hardware_id,
+                values=[KeyValue(key=str(k), value=str(v)) for k, v in values.items()]))
         with self._diag_lock:
             self.pub_diag.publish(msg)
+
+    def _ack(self, topic: str, accepted: bool, reason: str, value: Any, after: int, effective: int | None = None,
+             level: str = "OK", stage: str = "arrival") -> None:
+        """One acknowledgement on /clic/request_ack (msg_docs/topics.md)."""
+        doc = {"topic": topic, "accepted": accepted, "level": level, "reason": reason, "stage": stage,
+               "received_after_pulse": after, "effective_pulse": effective, "value": self._value_text(value)}
+        with self._ack_lock:
+            if not accepted:
+                self._rejections_since_status.append(f"{topic}: {reason}")
+            self.pub_ack.publish(String(data=json.dumps(doc)))
 
     @staticmethod
     def _value_text(value: Any) -> str:
         text = repr(value.tolist() if isinstance(value, np.ndarray) else value)
         return text if len(text) <= 200 else text[:197] + "..."
 
-    def _reject(self, topic: str, reason: str, value: Any, after: int, level=DiagnosticStatus.ERROR) -> None:
-        self._diag(level, f"{NODE_NAME}/input", reason,
-                   {"topic": topic, "value": self._value_text(value), "received_after_pulse": after})
+    def _reject(self, topic: str, reason: str, value: Any, after: int, level: str = "ERROR",
+                stage: str = "arrival") -> None:
+        self._ack(topic, False, reason, value, after, level=level, stage=stage)
         self.get_logger().warning(f"rejected {topic}: {reason}")
 
     # --------------------------------------------------------------- inputs
@@ -317,13 +426,12 @@ class LinacSim(Node):
         try:
             ch = self.control.submit(kind, value, topic)
         except SettingError as exc:
-            level = DiagnosticStatus.WARN if isinstance(exc, EmptyRequest) else DiagnosticStatus.ERROR
+            level = "WARN" if isinstance(exc, EmptyRequest) else "ERROR"
             shown = dict(zip(value[0], value[1].tolist())) if kind == "named" else value
             self._reject(topic, str(exc), shown, self.control.frozen, level)
             return
-        self._diag(DiagnosticStatus.OK, f"{NODE_NAME}/input", f"accepted, effective at pulse {ch.effective}",
-                   {"topic": topic, "value": self._value_text(ch.value), "received_after_pulse": ch.received_after,
-                    "effective_pulse": ch.effective})
+        self._ack(topic, True, f"accepted, effective at pulse {ch.effective}", ch.value, ch.received_after,
+                  ch.effective)
 
     # ---------------------------------------------------------------- pulses
     def _publish_readback(self) -> None:
@@ -331,7 +439,7 @@ class LinacSim(Node):
 
     def _before_pulse(self, prep) -> None:
         for ch, reason in prep.rejected:
-            self._reject(ch.source, reason, ch.value, prep.pulse_id - 1)
+            self._reject(ch.source, reason, ch.value, prep.pulse_id - 1, stage="application")
         if prep.corrector_changed:
             self._publish_readback()  # just before the first pulse under the new kicks
 
@@ -346,6 +454,7 @@ class LinacSim(Node):
         if p.pulse_id != prep.pulse_id:
             raise RuntimeError(f"pulse id mismatch: machine {p.pulse_id}, control {prep.pulse_id}")
         pid = prep.pulse_id
+        self.pub_clock.publish(cv.clock_message(self.machine_time.ns(pid)))  # before the pulse's messages
         stamp = self.get_clock().now().seconds_nanoseconds()
         self.pub_bpm_x.publish(cv.bpm_message(pid, stamp[0], stamp[1], st, p.bpm_x))
         self.pub_bpm_y.publish(cv.bpm_message(pid, stamp[0], stamp[1], st, p.bpm_y))
@@ -366,15 +475,35 @@ class LinacSim(Node):
         self._last_status_t, self._last_status_pulse, self._last_status_missed = now, self.pulses, self.missed_slots
         c = self.control
         s = c.state()
-        self._diag(DiagnosticStatus.OK, f"{NODE_NAME}/machine", "running", {
-            "pulse_id": self.pulses, "pulse_rate_hz": f"{rate:.1f}", "rate_hz_requested": self.rate_hz,
-            "missed_pulses": self.missed_slots, "corrector_revision": s.corrector_revision,
-            "bunch_population": s.bunch_population, "energy_offset": s.energy_offset,
-            "energy_offset_mode": s.energy_offset_mode, "rf_scale": s.rf_scale,
-            "quad_scale_f": s.quad_scale_f, "quad_scale_d": s.quad_scale_d, "latency_pulses": self.latency,
-            "pending_changes": c.pending(), "accepted_total": c.accepted, "rejected_total": c.rejected,
-            "models_pending": self.machine.conditions.pending(), "started_at_ns": self._started_ns,
-            "bpm_topic": self.bpm_topics[0]})
+        OK, WARN = DiagnosticStatus.OK, DiagnosticStatus.WARN
+        with self._ack_lock:
+            rejections, self._rejections_since_status = self._rejections_since_status, []
+        pending_models = self.machine.conditions.pending()
+        rate_text = f"{rate:.1f} Hz" + (f" of {self.rate_hz:g} Hz requested" if self.rate_hz else " (free running)")
+        # one status per component, all in one array (as diagnostic aggregators expect)
+        self._diag_array([
+            (OK, f"{NODE_NAME}/machine", "running", {
+                "pulse_id": self.pulses, "pulse_rate_hz": f"{rate:.1f}", "rate_hz_requested": self.rate_hz,
+                "missed_pulses": self.missed_slots, "corrector_revision": s.corrector_revision,
+                "bunch_population": s.bunch_population, "energy_offset": s.energy_offset,
+                "energy_offset_mode": s.energy_offset_mode, "rf_scale": s.rf_scale,
+                "quad_scale_f": s.quad_scale_f, "quad_scale_d": s.quad_scale_d, "latency_pulses": self.latency,
+                "pending_changes": c.pending(), "accepted_total": c.accepted, "rejected_total": c.rejected,
+                "models_pending": pending_models, "started_at_ns": self._started_ns,
+                "bpm_topic": self.bpm_topics[0]}),
+            (WARN if missed else OK, f"{NODE_NAME}/pulse_loop",
+             (f"missed {missed} pulse slots: " if missed else "") + rate_text, {
+                 "pulse_rate_hz": f"{rate:.1f}", "rate_hz_requested": self.rate_hz, "missed_pulses": self.missed_slots,
+                 "missed_last_period": missed, "machine_time_s": f"{self.machine_time.ns(self.pulses) * 1e-9:.6f}"}),
+            (OK, f"{NODE_NAME}/model_builder",
+             f"{pending_models} linear model(s) waiting or building" if pending_models else "idle", {
+                 "models_pending": pending_models, "models_built": self.machine.conditions.builds}),
+            (WARN if rejections else OK, f"{NODE_NAME}/requests",
+             f"{len(rejections)} rejected in the last period, last: {rejections[-1]}" if rejections else
+             "no rejection in the last period", {
+                 "accepted_total": c.accepted, "rejected_total": c.rejected, "pending_changes": c.pending(),
+                 "ack_topic": self.resolve_topic_name(cv.node_topic(cv.TOPIC_REQUEST_ACK))}),
+        ])
         if missed:
             self.get_logger().warning(
                 f"missed {missed} pulse slots in the last {dt:.1f} s: {rate:.1f} Hz of {self.rate_hz:g} Hz "
@@ -388,17 +517,22 @@ class LinacSim(Node):
         self._shared_reported = others
 
     def _run(self) -> None:
-        period = 1.0 / self.rate_hz if self.rate_hz > 0 else 0.0
-        next_pulse = t_start = time.monotonic()
-        next_status = next_pulse
+        rate = None
+        next_status = time.monotonic()
         try:
             while not self._stop.is_set():
+                self._wake.clear()
+                self._apply_parameters()
+                if self.rate_hz != rate:  # at start, or rate_hz changed: a new schedule from now
+                    rate = self.rate_hz
+                    period = 1.0 / rate if rate > 0 else 0.0
+                    next_pulse = time.monotonic()
                 now = time.monotonic()
                 if now >= next_status:
                     self._status()
                     next_status = now + STATUS_PERIOD_S
                 if period and now < next_pulse:
-                    self._stop.wait(min(next_pulse, next_status) - now)
+                    self._wake.wait(min(next_pulse, next_status) - now)
                     continue
                 self.pulse_once()
                 if not period:
@@ -406,11 +540,15 @@ class LinacSim(Node):
                     # the GIL now, not after the 5 ms switch interval
                     time.sleep(0)
                 else:
-                    # fixed rate; after a stall, restart the schedule rather than burst
-                    # (the slots it skipped count as missed pulses)
-                    next_pulse = max(next_pulse + period, time.monotonic() - period)
-                    slots = int((time.monotonic() - t_start) / period)  # slots due before this instant
-                    self.missed_slots = max(self.missed_slots, slots - self.pulses)
+                    # fixed rate on a fixed grid of slots: after a slow pulse the
+                    # machine catches up the slots it is late by, up to MAX_LAG_S;
+                    # slots further back are skipped and count as missed pulses
+                    next_pulse += period
+                    floor = time.monotonic() - MAX_LAG_S
+                    if next_pulse < floor:
+                        skip = math.ceil((floor - next_pulse) / period)
+                        self.missed_slots += skip
+                        next_pulse += skip * period
                 if self.max_pulses and self.pulses >= self.max_pulses:
                     self._status()
                     break

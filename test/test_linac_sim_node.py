@@ -36,6 +36,7 @@ from rclpy.context import Context  # noqa: E402
 from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 from rclpy.signals import SignalHandlerOptions  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus  # noqa: E402
+from rosgraph_msgs.msg import Clock  # noqa: E402
 from sensor_msgs.msg import JointState  # noqa: E402
 from std_msgs.msg import Float64, Float64MultiArray, String  # noqa: E402
 
@@ -182,6 +183,8 @@ ALL_MACHINE_TOPICS = [
     (cv.TOPIC_TRUTH_EMITTANCE, Float64MultiArray, cv.STREAM_SUB_QOS),
     (cv.TOPIC_TRUTH_PROFILE, Float64MultiArray, cv.STREAM_SUB_QOS),
     (cv.TOPIC_DIAGNOSTICS, DiagnosticArray, cv.DIAGNOSTICS_QOS),
+    (cv.TOPIC_CLOCK, Clock, cv.CLOCK_QOS),
+    (cv.TOPIC_REQUEST_ACK, String, cv.ACK_QOS),
 ]
 CORRECTION_TOPICS = [(cv.TOPIC_SUMMARY, String, cv.LATCHED_QOS), (cv.TOPIC_PROGRESS, String, cv.COMMAND_QOS)]
 
@@ -376,15 +379,40 @@ def test_truth_topics(machine_run, layout):
     assert p[n] == pytest.approx(e[2], rel=0.05) and p[2 * n] == pytest.approx(e[1], rel=0.05)
 
 
+def _acks(lis):
+    """Every acknowledgement (/clic/request_ack JSON) received, oldest first."""
+    return [json.loads(m.data) for m in lis.snapshot(cv.TOPIC_REQUEST_ACK)]
+
+
 def _accepted(lis, topic, after_count):
-    """The 'accepted' diagnostics for `topic` beyond the first after_count."""
-    out = []
-    for arr in lis.snapshot(cv.TOPIC_DIAGNOSTICS):
-        for st in arr.status:
-            kv = {v.key: v.value for v in st.values}
-            if st.level == DiagnosticStatus.OK and st.name == "linac_sim/input" and kv.get("topic") == topic:
-                out.append(kv)
-    return out[after_count:]
+    """The acceptances of requests on `topic` beyond the first after_count."""
+    return [a for a in _acks(lis) if a["accepted"] and a["topic"] == topic][after_count:]
+
+
+def test_machine_time_of_pulse_n_is_n_over_the_rate():
+    """Pulse n at n / rate_hz s; a rate change continues from the last pulse's
+    time; at rate 0 (free running) the CLIC 50 Hz period per pulse."""
+    t = cv.MachineTime(100.0)
+    assert [t.ns(n) for n in (0, 1, 250)] == [0, 10_000_000, 2_500_000_000]
+    t.set_rate(0.0, 250)  # free running from pulse 251 on
+    assert t.ns(251) == 2_500_000_000 + 20_000_000 and t.ns(300) == 2_500_000_000 + 50 * 20_000_000
+    t.set_rate(1000.0, 300)
+    assert t.ns(301) - t.ns(300) == 1_000_000
+    msg = cv.clock_message(t.ns(301))
+    assert msg.clock.sec * 1_000_000_000 + msg.clock.nanosec == t.ns(301)
+
+
+def test_clock_is_the_machine_time_of_the_pulses(machine_run):
+    """/clock (rosgraph_msgs/Clock) carries pulse n's machine time n / rate_hz,
+    published just before the pulse's BPM messages."""
+    lis = machine_run["listener"]
+    _wait_pulses(lis, 5)
+    clocks = [m.clock.sec * 1_000_000_000 + m.clock.nanosec for m in lis.snapshot(cv.TOPIC_CLOCK)]
+    period = int(1e9 / RATE_HZ)
+    assert len(clocks) > 5 and all(t % period == 0 for t in clocks), clocks[:5]
+    assert all(b > a for a, b in zip(clocks, clocks[1:]))
+    newest = max(f.pulse_id for f in bpm_frames(lis, cv.TOPIC_BPM_Y))
+    assert newest * period <= clocks[-1] <= (newest + 20) * period
 
 
 def test_setpoint_takes_effect_after_latency(machine_run, layout):
@@ -504,12 +532,37 @@ def _bad_inputs(layout):
 
 
 def _errors(lis):
-    out = []
-    for arr in lis.snapshot(cv.TOPIC_DIAGNOSTICS):
-        for st in arr.status:
-            if st.level == DiagnosticStatus.ERROR and st.name == "linac_sim/input":
-                out.append((st.message, {v.key: v.value for v in st.values}))
-    return out
+    """(reason, ack) of every rejection with level ERROR."""
+    return [(a["reason"], a) for a in _acks(lis) if not a["accepted"] and a["level"] == "ERROR"]
+
+
+def test_acks_on_their_own_topic_and_one_status_per_component(machine_run, layout):
+    """Every request is acknowledged on /clic/request_ack (topic, accepted,
+    reason, the pulse it applies at); /diagnostics carries only the periodic
+    health, one DiagnosticStatus per component with the machine's hardware_id."""
+    lis = machine_run["listener"]
+    n0 = len(_acks(lis))
+    lis.pubs["delta"].publish(Float64(data=0.5))  # beyond |delta| <= 0.1
+    lis.pubs["delta"].publish(Float64(data=0.0))  # the current value: accepted
+    bad, good = lis.wait_for(lambda: (lambda a: a if len(a) >= 2 else None)(_acks(lis)[n0:]), 10, "two acks")
+    assert bad["topic"] == good["topic"] == cv.TOPIC_ENERGY_OFFSET
+    assert not bad["accepted"] and bad["level"] == "ERROR" and "0.5" in bad["reason"]
+    assert bad["effective_pulse"] is None and bad["stage"] == "arrival"
+    assert good["accepted"] and good["effective_pulse"] == good["received_after_pulse"] + 1 + LATENCY
+    assert good["reason"] == f"accepted, effective at pulse {good['effective_pulse']}"
+    time.sleep(1.2)
+
+    def periodic():
+        arrays = [a for a in lis.snapshot(cv.TOPIC_DIAGNOSTICS) if any(s.name == "linac_sim/machine" for s in a.status)]
+        return arrays[-1] if arrays else None
+    arr = lis.wait_for(periodic, 5, "the periodic status")
+    names = [st.name for st in arr.status]
+    assert names == ["linac_sim/machine", "linac_sim/pulse_loop", "linac_sim/model_builder", "linac_sim/requests"]
+    assert {st.hardware_id for st in arr.status} == {f"clic_vacc/{yaml.safe_load(lis.latest(cv.TOPIC_MACHINE_CONFIG).data)['machine']}"}
+    req = {v.key: v.value for v in arr.status[3].values}
+    assert int(req["rejected_total"]) >= 1 and req["ack_topic"] == cv.TOPIC_REQUEST_ACK
+    # no per-request status on /diagnostics any more
+    assert not any(st.name == "linac_sim/input" for a in lis.snapshot(cv.TOPIC_DIAGNOSTICS) for st in a.status)
 
 
 def test_bad_inputs_rejected_state_kept(machine_run, layout):
@@ -579,22 +632,43 @@ def test_joint_state_positions_without_names_is_an_error(machine_run):
     """Contract: a JointState with positions but no names is an ERROR; only
     an empty one (nothing asked) is a WARN."""
     lis = machine_run["listener"]
-    for names, pos, level, text in [([], [1e-6, 2e-6], DiagnosticStatus.ERROR, "2 positions but no names"),
-                                    ([], [], DiagnosticStatus.WARN, "empty setpoint")]:
-        n0 = len(_diag_statuses(lis, "linac_sim/input"))
+    for names, pos, level, text in [([], [1e-6, 2e-6], "ERROR", "2 positions but no names"),
+                                    ([], [], "WARN", "empty setpoint")]:
+        n0 = len(_acks(lis))
         js = JointState()
         js.name, js.position = names, pos
         lis.pubs["named"].publish(js)
-        st, kv = lis.wait_for(lambda: _diag_statuses(lis, "linac_sim/input")[n0:], 10, "a rejection")[0]
-        assert st.level == level and text in st.message and kv["topic"] == cv.TOPIC_SETPOINT_NAMED, st
+        ack = lis.wait_for(lambda: _acks(lis)[n0:], 10, "a rejection")[0]
+        assert not ack["accepted"] and ack["level"] == level and text in ack["reason"], ack
+        assert ack["topic"] == cv.TOPIC_SETPOINT_NAMED and ack["effective_pulse"] is None, ack
 
 
-def test_parameters_outside_their_ranges_are_refused(machine_run, tmp_path):
-    """At start (both nodes: exit 2 with the reason) and at run time (the
-    parameters are read only: refused with the reason, value kept)."""
+def _set_parameters(lis, node_name, **values):
+    """Set parameters through rclpy's parameter service client (no ros2cli
+    here; `ros2 param set` uses the same service) -> the SetParametersResult list."""
     from rclpy.parameter import Parameter
     from rclpy.parameter_client import AsyncParameterClient
 
+    client = AsyncParameterClient(lis.node, node_name)
+    assert client.wait_for_services(10.0)
+    result = client.set_parameters([Parameter(k, value=v) for k, v in values.items()])
+    lis.wait_for(result.done, 10, "the set_parameters answer")
+    return result.result().results
+
+
+def _get_parameter(lis, node_name, name):
+    from rclpy.parameter_client import AsyncParameterClient
+
+    client = AsyncParameterClient(lis.node, node_name)
+    got = client.get_parameters([name])
+    lis.wait_for(got.done, 10, "the get_parameters answer")
+    v = got.result().values[0]
+    return v.double_value if v.type == 3 else v.integer_value if v.type == 2 else v.string_value
+
+
+def test_parameters_outside_their_ranges_are_refused(machine_run, tmp_path):
+    """At start (both nodes: exit 2 with the reason) and at run time (refused
+    with the reason, value kept: outside its range, or read only)."""
     env = ros_helpers.base_env() | {"ROS_DOMAIN_ID": "0"}  # refused before any ROS traffic
     for exe, param, text in [("linac_sim", "rate_hz:=-5.0", "rate_hz out of range"),
                              ("dw_corrector", "gain:=2.0", "gain out of range")]:
@@ -603,15 +677,60 @@ def test_parameters_outside_their_ranges_are_refused(machine_run, tmp_path):
         assert p.returncode == 2 and "bad parameters" in p.stderr and text in p.stderr, (exe, p.stderr)
         assert "Traceback" not in p.stderr
     lis = machine_run["listener"]
-    client = AsyncParameterClient(lis.node, "linac_sim")
-    assert client.wait_for_services(10.0)
-    result = client.set_parameters([Parameter("rate_hz", value=5.0e6)])
-    lis.wait_for(result.done, 10, "the set_parameters answer")
-    answer = result.result().results[0]
-    assert not answer.successful and "read-only" in answer.reason, answer
-    got = client.get_parameters(["rate_hz"])
-    lis.wait_for(got.done, 10, "the get_parameters answer")
-    assert got.result().values[0].double_value == RATE_HZ
+    for values, text in [({"rate_hz": 5.0e6}, "out of range"), ({"latency_pulses": -1}, "out of range"),
+                         ({"bpm_resolution": 1.0}, "out of range"), ({"seed": 4}, "read-only"),
+                         ({"machine": "B"}, "read-only"), ({"rate_hz": "fast"}, "type")]:
+        answer = _set_parameters(lis, "linac_sim", **values)[0]
+        assert not answer.successful and text in answer.reason, (values, answer)
+    assert _get_parameter(lis, "linac_sim", "rate_hz") == RATE_HZ
+    assert _get_parameter(lis, "linac_sim", "seed") == SEED
+
+
+def _machine_status(lis):
+    """-> a function giving the machine's newest periodic status (key -> value), or None."""
+    def newest():
+        for a in reversed(lis.snapshot(cv.TOPIC_DIAGNOSTICS)):
+            for st in a.status:
+                if st.name == "linac_sim/machine" and st.message == "running":
+                    return {v.key: v.value for v in st.values}
+        return None
+    return newest
+
+
+def test_run_time_parameters_apply_between_pulses(machine_run, layout):
+    """rate_hz, latency_pulses, truth_profile_every and bpm_resolution change
+    while the machine runs (applied before the next pulse; layout and
+    configuration republished where they say the value), then go back."""
+    lis = machine_run["listener"]
+    try:
+        assert all(r.successful for r in _set_parameters(lis, "linac_sim", rate_hz=40.0, latency_pulses=0,
+                                                         bpm_resolution=0.0))
+        lis.wait_for(lambda: json.loads(lis.latest(cv.TOPIC_LAYOUT).data)["latency_pulses"] == 0, 10,
+                     "the layout with latency 0")
+        lay = json.loads(lis.latest(cv.TOPIC_LAYOUT).data)
+        assert lay["bpm_resolution"] == 0.0
+        doc = yaml.safe_load(lis.latest(cv.TOPIC_MACHINE_CONFIG).data)
+        assert doc["parameters"]["bpm_resolution"]["value"] == 0.0
+        assert "set by the linac_sim parameter" in doc["parameters"]["bpm_resolution"]["why"]
+        # latency 0: effective at the next pulse
+        n_acc = len(_accepted(lis, cv.TOPIC_SETPOINT_Y, 0))
+        rev0, _, _, y0 = _readback(lis)
+        lis.pubs["y"].publish(cv.float_multi_array(y0, "corrector"))
+        acc = lis.wait_for(lambda: _accepted(lis, cv.TOPIC_SETPOINT_Y, n_acc), 5, "accepted diagnostic")[0]
+        assert int(acc["effective_pulse"]) == int(acc["received_after_pulse"]) + 1
+        _wait_readback_rev(lis, rev0 + 1)
+        # noise-free readings: two pulses under one state read the same
+        _wait_pulses(lis, 3)
+        a, b = bpm_frames(lis, cv.TOPIC_BPM_Y)[-2:]
+        assert a.state == b.state and np.array_equal(a.readings, b.readings)
+        time.sleep(2.5)
+        st = lis.wait_for(_machine_status(lis), 5, "the machine status")
+        assert float(st["rate_hz_requested"]) == 40.0 and abs(float(st["pulse_rate_hz"]) - 40.0) < 6, st
+        assert _get_parameter(lis, "linac_sim", "rate_hz") == 40.0
+    finally:
+        assert all(r.successful for r in _set_parameters(lis, "linac_sim", rate_hz=RATE_HZ,
+                                                         latency_pulses=LATENCY, bpm_resolution=-1.0))
+    lis.wait_for(lambda: json.loads(lis.latest(cv.TOPIC_LAYOUT).data) == layout, 10, "the layout as before")
 
 
 def test_a_second_machine_is_refused_one_under_another_namespace_runs(machine_run):
@@ -762,6 +881,26 @@ def test_ros_machine_names_foreign_correctors_second_publisher_and_node_name(mac
             with contextlib.suppress(Exception):
                 i.close()
         op.close()
+
+
+def test_a_missed_rate_is_reported(tmp_path):
+    """A rate the machine cannot make (a fully tracked profile every pulse at
+    5 kHz): WARN on linac_sim/pulse_loop with the slots missed, the machine
+    status counts them, and the log says so every period."""
+    machine_yaml = write_short_machine(tmp_path)
+    params = dict(machine=str(machine_yaml), seed=SEED, rate_hz=5000.0, truth_profile_every=1)
+    with running_machine(tmp_path, params, [(cv.TOPIC_DIAGNOSTICS, DiagnosticArray, cv.DIAGNOSTICS_QOS)]) as run:
+        lis = run["listener"]
+
+        def warned():
+            return [st for st, _ in _diag_statuses(lis, "linac_sim/pulse_loop", DiagnosticStatus.WARN)]
+        st = lis.wait_for(warned, 15, "a pulse_loop warning")[0]
+        kv = {v.key: v.value for v in st.values}
+        assert st.message.startswith("missed ") and "of 5000 Hz requested" in st.message, st.message
+        assert int(kv["missed_pulses"]) > 0 and float(kv["pulse_rate_hz"]) < 5000
+        machine = _diag_statuses(lis, "linac_sim/machine", DiagnosticStatus.OK)[-1][1]
+        assert int(machine["missed_pulses"]) > 0
+        lis.wait_for(lambda: "pulse slots in the last" in run["proc"].log_path.read_text(), 10, "the log warning")
 
 
 def test_flood_of_new_conditions_never_stalls_the_pulse_loop(tmp_path):

@@ -170,3 +170,47 @@ def test_linear_pulses_never_hide_a_loss(short_cfg):
             if not p.tracked:
                 kinds["linear"] += 1
     assert kinds["linear"] > 0 and kinds["lossy"] > 0, kinds
+
+
+def test_unchanged_settings_repeat_the_physics_with_fresh_noise(short_cfg):
+    """A pulse under the settings of the last one reuses its noise-free result
+    (deterministic physics; a lossy uncorrected machine, tracked, then pulses
+    as fast as a corrected one): same truth, new noise, exact readings; any
+    setting change computes afresh."""
+    m = Machine(short_cfg.replace(bpm_resolution=1e-6), seed=3)
+    m.set_corrector_kicks(y=np.full(m.n_correctors, 9e-5))  # loses beam: every pulse tracked
+    first = m.pulse()
+    assert first.tracked and not first.valid.all()
+    again = m.pulse()
+    ref = m.pulse(force_tracking=True)  # the reference, never from the repeat
+    assert again.truth.emittance_y == ref.truth.emittance_y == first.truth.emittance_y
+    np.testing.assert_array_equal(again.truth.centroid_y, ref.truth.centroid_y)
+    np.testing.assert_array_equal(again.valid, ref.valid)
+    ok = again.valid
+    assert not np.array_equal(again.bpm_y[ok], first.bpm_y[ok])  # fresh noise
+    assert np.std(again.bpm_y[ok] - again.truth.centroid_y[ok] + m.misalignment.bpm_dy[ok]) < 3e-6
+    again.truth.centroid_y[:] = 0.0  # a consumer's change does not leak into the next pulse
+    assert np.array_equal(m.pulse().truth.centroid_y, ref.truth.centroid_y)
+    m.set_corrector_kicks(y=np.zeros(m.n_correctors))
+    assert m.pulse().truth.emittance_y != first.truth.emittance_y
+
+
+def test_resumed_tracking_equals_a_full_track_to_the_bit(short_cfg):
+    """A tracked pulse starts from the last checkpoint upstream of the first
+    changed kick (tracking.Tracker.track_resumed): the same bits as tracking
+    the whole line (force_tracking), for changes anywhere, on a lossy machine."""
+    m = Machine(short_cfg.replace(bpm_resolution=0.0), seed=3)
+    n = m.n_correctors
+    ky = np.full(n, 9e-5)  # loses beam: every pulse tracked
+    rng = np.random.default_rng(0)
+    for q in [n - 1, n // 2, 0, n // 3, n // 3 + 1, n - 5]:
+        ky[q:q + 3] = rng.uniform(-9e-5, 9e-5, ky[q:q + 3].size)
+        m.set_corrector_kicks(x=np.full(n, 1e-6) if q == 0 else None, y=ky)
+        p = m.pulse()
+        ref = m.pulse(force_tracking=True)
+        assert p.tracked and not p.valid.all()
+        for a, b in [(p.bpm_y, ref.bpm_y), (p.bpm_x, ref.bpm_x), (p.truth.transmission, ref.truth.transmission)]:
+            np.testing.assert_array_equal(a, b)
+        np.testing.assert_array_equal([p.truth.emittance_x, p.truth.emittance_y],
+                                      [ref.truth.emittance_x, ref.truth.emittance_y])
+    assert m._resume[m.condition].states[0] is not None  # the short line has checkpoints
