@@ -22,9 +22,21 @@ SEED = {
     ("A", "DF+WF"): "about 20 (Ref. [3])",
     ("B", "DW"): "9 at 2000 m, 10 at the end",
     ("C", "DW-schedule"): "about 10",
+    ("C", "DW"): "about 10 (the seed ran C with the schedule)",
     ("C", "DF+WF"): "about 20 (Ref. [3])",
     ("B", "DF+WF"): "about 20 (Ref. [3])",
 }
+
+
+def percentile(values: np.ndarray, q: float) -> float:
+    """Linear-interpolated percentile where a lost machine counts as +inf: an
+    interpolation that touches a lost machine is lost (numpy gives nan there)."""
+    v = np.sort(np.asarray(values, dtype=float))
+    pos = q / 100.0 * (len(v) - 1)
+    lo, hi = int(np.floor(pos)), int(np.ceil(pos))
+    if not np.isfinite(v[hi]):
+        return float("inf")
+    return float(v[lo] + (v[hi] - v[lo]) * (pos - lo))
 
 
 def _at(r: dict, s: float) -> float:
@@ -62,7 +74,7 @@ def rows(results: list[dict]) -> list[dict]:
         kept = sum(keeps_beam(r.get("transmission")) for r in rs)
         out.append(dict(machine=machine, recipe=recipe, bpm_resolution=res, overrides=json.loads(ov),
                         machine_overrides=json.loads(mov), n=len(rs), median=float(np.median(ey)),
-                        p10=float(np.percentile(ey, 10)), p90=float(np.percentile(ey, 90)), kept=kept,
+                        p10=percentile(ey, 10), p90=percentile(ey, 90), kept=kept,
                         at800=float(np.median([_at(r, 800.0) for r in rs])),
                         at1500=float(np.median([_at(r, 1500.0) for r in rs])),
                         at2000=float(np.median([_at(r, 2000.0) for r in rs])),

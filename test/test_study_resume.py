@@ -117,3 +117,14 @@ def test_a_task_rerun_under_a_new_key_counts_once_in_tables():
     assert sorted((r["seed"], r["key"]) for r in latest) == [(1, "new1"), (2, "old2")]
     (row,) = rows(latest)
     assert row["n"] == 2 and row["median"] == pytest.approx(3.5e-8)
+
+
+def test_percentiles_count_lost_machines_as_lost():
+    import numpy as np
+
+    from clic_vacc.tables import percentile
+
+    v = np.array([1.0, 2.0, 3.0, np.inf, np.inf])
+    assert percentile(v, 10) == pytest.approx(np.percentile(v[:3], 20))  # 0.4 of the way from 1 to 2
+    assert percentile(v, 90) == np.inf and percentile(v, 50) == 3.0
+    assert percentile(np.array([1.0, 3.0]), 50) == 2.0
