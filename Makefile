@@ -47,7 +47,7 @@ RUN_ENV := env -u ROS_LOCALHOST_ONLY \
 	MPLBACKEND=Agg \
 	PATH=$(VENV)/bin:$(PATH)
 
-.PHONY: all venv build test demo track bench clean env
+.PHONY: all venv build test test-ws demo track bench clean env
 
 all: test
 
@@ -89,12 +89,44 @@ build: venv
 		{ echo "error: colcon did not install lib/clic_vacc executables" >&2; exit 1; }
 
 # pytest exit 5 means "no tests collected": treat that as a failure.
+# The other options (-ra, -p no:cacheprovider, markers, durations) are in
+# pytest.ini, shared with `colcon test` and IDEs.
 test: build
-	@$(RUN_ENV) $(PY) -m pytest test -ra -p no:cacheprovider \
-		--timeout=$(PYTEST_TIMEOUT) --durations=15 $(PYTEST_ARGS); \
+	@$(RUN_ENV) $(PY) -m pytest test --timeout=$(PYTEST_TIMEOUT) $(PYTEST_ARGS); \
 	rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "error: pytest collected no tests" >&2; exit 1; fi; \
 	exit $$rc
+
+# The package as a ROS user has it: a fresh standard workspace
+# ($(WS)/src/clic_vacc, a copy of this tree's tracked and untracked,
+# not ignored files, so uncommitted edits count), `colcon build` and
+# `colcon test` there with the venv's colcon (nothing sourced, as in
+# `colcon build && colcon test`), then `colcon test-result --verbose`.
+# Fails on a failed build, a failed test, or no test results at all.
+# WS_PYTEST_ARGS selects tests (colcon test --pytest-args); empty runs the
+# whole suite.  CI runs the subset WS_CI_TESTS (see .ci/run).
+# WS=DIR: that workspace (its src/clic_vacc must not exist yet) instead of
+# a new temporary directory, which is left for inspection.
+WS ?=
+WS_PYTEST_ARGS ?=
+WS_CI_TESTS := test/test_ament_layout.py test/test_nodes_e2e.py test/test_namespaces.py \
+	test/test_flake8.py test/test_pep257.py
+
+test-ws: venv
+	@set -e; ws="$(WS)"; [ -n "$$ws" ] || ws=$$(mktemp -d "$${TMPDIR:-/tmp}/clic_vacc_ws.XXXXXX"); \
+	[ ! -e "$$ws/src/clic_vacc" ] || { echo "error: $$ws/src/clic_vacc exists" >&2; exit 1; }; \
+	mkdir -p "$$ws/src/clic_vacc"; \
+	git ls-files -z --cached --others --exclude-standard \
+		| tar --null --ignore-failed-read -cf - -T - 2>/dev/null | tar -xf - -C "$$ws/src/clic_vacc"; \
+	echo "workspace $$ws"; cd "$$ws"; \
+	export PATH="$(VENV)/bin:$$PATH"; unset PYTHONPATH AMENT_PREFIX_PATH ROS_LOCALHOST_ONLY; \
+	colcon build --event-handlers desktop_notification-; \
+	colcon test --event-handlers desktop_notification- console_direct+ \
+		$(if $(strip $(WS_PYTEST_ARGS)),--pytest-args $(WS_PYTEST_ARGS)); \
+	colcon test-result --verbose; \
+	n=$$(grep -ho 'tests="[0-9]*"' build/clic_vacc/pytest.xml | head -1 | tr -dc 0-9); \
+	[ "$${n:-0}" -gt 0 ] || { echo "error: colcon test ran no tests" >&2; exit 1; }; \
+	echo "workspace tests: $$n, all passed ($$ws)"
 
 # The main job: linac_sim + dw_corrector (full DW on machine A from measured
 # responses) as separate ROS processes, every topic logged to MCAP, then plots.

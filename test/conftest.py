@@ -26,8 +26,8 @@ os.environ.update(ros_helpers.base_env())
 
 
 def pytest_report_header(config):
-    prefix = ros_helpers.package_prefix_from_layout()
-    lines = [f"clic_vacc install prefix: {prefix}"
+    prefix = ros_helpers.package_prefix()
+    lines = [f"clic_vacc install prefix: {prefix} (from the {ros_helpers.PACKAGE_PREFIX_SOURCE})"
              + ("" if prefix.is_dir() else "  (MISSING: run `make build`)")]
     stale = _stale_installed_modules()
     if stale:

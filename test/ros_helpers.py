@@ -4,8 +4,20 @@ ros2cli is not available (PyPI ROS wheels), so these helpers reproduce what
 `ros2 run clic_vacc <exe>` does: ament index lookup of the package prefix,
 then <prefix>/lib/clic_vacc/<exe>, which must be an executable file.
 
+Install prefix of clic_vacc (`package_prefix()`): what the ament index
+resolves (`get_package_prefix('clic_vacc')` over AMENT_PREFIX_PATH, as
+`ros2 run` and a shell that sourced a workspace's install/setup.bash see it),
+so the tests run alike from the repository (`make test`: <repo>/install) and
+from a standard workspace (ws/src/clic_vacc, `colcon build && colcon test`:
+ws/install).  Without an ament entry (a plain `pytest` from an IDE, no
+AMENT_PREFIX_PATH; a workspace whose install/setup.bash was not sourced)
+it takes the nearest colcon install/ at or above the source tree:
+<repo>/install, or <ws>/install for <ws>/src/clic_vacc.
+A clic_vacc found in the venv itself (a stray `pip install .`, scripts in
+bin/ where `ros2 run` does not look) does not count.
+
 Environment layout (kept in step with the Makefile):
-  * AMENT_PREFIX_PATH: the colcon install prefix of clic_vacc first, then the
+  * AMENT_PREFIX_PATH: the install prefix of clic_vacc first, then the
     venv prefix (where the ROS wheels put share/ament_index).
   * PYTHONPATH: source tree first, then the install site-packages.  Tests and
     the nodes they start import the same (source) code; the install
@@ -30,6 +42,7 @@ from clic_vacc_nodes.node_processes import DOMAIN_LOCK_DIR, DOMAIN_MAX, DOMAIN_M
 INSTALL_BASE = REPO_ROOT / "install"
 PYVER = f"{sys.version_info.major}.{sys.version_info.minor}"
 
+
 class Ros2RunError(RuntimeError):
     """An executable cannot be resolved the way `ros2 run` would."""
 
@@ -41,8 +54,57 @@ def package_prefix_from_layout(install_base: Path = INSTALL_BASE) -> Path:
     return install_base if layout == "merged" else install_base / PACKAGE
 
 
+def _has_ament_marker(prefix: Path) -> bool:
+    return (prefix / "share" / "ament_index" / "resource_index" / "packages" / PACKAGE).is_file()
+
+
+def package_prefix_from_ament_index(environ=None) -> Path | None:
+    """Prefix the ament index (AMENT_PREFIX_PATH of `environ`, default this
+    process) resolves clic_vacc to, or None: not on the path, or only the
+    venv itself (a `pip install .`, not a colcon install)."""
+    env = os.environ if environ is None else environ
+    venv = os.path.realpath(sys.prefix)
+    for entry in env.get("AMENT_PREFIX_PATH", "").split(os.pathsep):
+        # get_package_prefix's search, minus the venv
+        if entry and _has_ament_marker(Path(entry)) and os.path.realpath(entry) != venv:
+            return Path(entry)
+    return None
+
+
+def package_prefix_from_enclosing_install(source: Path = REPO_ROOT) -> Path | None:
+    """Prefix in the nearest colcon install/ at or above the source tree that
+    holds clic_vacc: <repo>/install (`make build`), or <ws>/install for a
+    source tree at <ws>/src/clic_vacc (`colcon build` in a workspace whose
+    install/setup.bash was not sourced)."""
+    for base in (source, *source.parents):
+        prefix = package_prefix_from_layout(base / "install")
+        if _has_ament_marker(prefix):
+            return prefix
+    return None
+
+
+def _resolve_package_prefix() -> tuple[Path, str]:
+    found = package_prefix_from_ament_index()
+    if found:
+        return found, "ament index (AMENT_PREFIX_PATH)"
+    found = package_prefix_from_enclosing_install()
+    if found:
+        return found, "colcon install/ enclosing the source tree"
+    return package_prefix_from_layout(), "repository layout, not built"
+
+
+# Resolved once, from the environment pytest started with (conftest then
+# puts it first on AMENT_PREFIX_PATH).
+PACKAGE_PREFIX, PACKAGE_PREFIX_SOURCE = _resolve_package_prefix()
+
+
+def package_prefix() -> Path:
+    """Install prefix of clic_vacc the tests use (see the module docstring)."""
+    return PACKAGE_PREFIX
+
+
 def install_site_packages(prefix: Path | None = None) -> Path:
-    prefix = prefix or package_prefix_from_layout()
+    prefix = prefix or package_prefix()
     return prefix / "lib" / f"python{PYVER}" / "site-packages"
 
 
@@ -54,7 +116,7 @@ def _prepend_unique(value: str | None, *front: str) -> str:
 
 def ament_prefix_path(current: str | None = None) -> str:
     """AMENT_PREFIX_PATH with our install prefix and the venv prefix in front."""
-    return _prepend_unique(current, str(package_prefix_from_layout()), sys.prefix)
+    return _prepend_unique(current, str(package_prefix()), sys.prefix)
 
 
 def base_env(environ: dict | None = None) -> dict:
@@ -100,7 +162,7 @@ def ros2_run_path(executable: str, package: str = PACKAGE) -> Path:
         raise Ros2RunError(
             f"package {package!r} not found in the ament index; "
             f"AMENT_PREFIX_PATH={os.environ.get('AMENT_PREFIX_PATH', '')!r}. "
-            f"Run `make build` (colcon) first.") from exc
+            f"Run `make build` (colcon) first, or source the workspace's install/setup.bash.") from exc
     lib_dir = prefix / "lib" / package
     path = lib_dir / executable
     if not path.is_file():

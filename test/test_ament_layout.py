@@ -48,11 +48,12 @@ def prefix() -> Path:
     from ament_index_python.packages import get_package_prefix
 
     found = Path(get_package_prefix(PACKAGE))
-    expected = ros_helpers.package_prefix_from_layout()
+    expected = ros_helpers.package_prefix()
     # A `pip install .` into the venv also registers clic_vacc in the ament
     # index, with its scripts in bin/ where ros2 run does not look.
     assert found.resolve() == expected.resolve(), (
         f"ament index resolves {PACKAGE} to {found}, not the colcon install {expected}")
+    assert found.resolve() != Path(sys.prefix).resolve(), f"{PACKAGE} resolves to the venv {sys.prefix}"
     return found
 
 
