@@ -29,6 +29,8 @@
   <test_depend>python3-rosbags</test_depend>
   <test_depend>python3-mcap-ros2-support</test_depend>
   <test_depend>python3-xtrack</test_depend>
+  <test_depend>ament_flake8</test_depend>
+  <test_depend>ament_pep257</test_depend>
 
   <export>
     <build_type>ament_python</build_type>

@@ -93,6 +93,7 @@ class Machine:
     background_builds: build linear models of new conditions on a worker
         thread and track pulses in full until they are ready (a pulse loop
         then never waits for a model build); default: build on first use.
+
     """
 
     def __init__(self, cfg: MachineConfig | str = "A", seed: int | None = 0,

@@ -400,4 +400,3 @@ def _summary_by_scan(path: str) -> LogSummary:
         profile=header.profile if header else "", library=header.library if header else "",
         message_count=sum(counts.values()), start_ns=start, end_ns=end,
         chunk_count=result.chunks, topics=topics, ros_distro=distro)
-

@@ -46,6 +46,7 @@ SEED_OFFSET = {"A": 0, "B": 100_000, "C": 200_000}
 def machine_seed(machine: str, seed: int) -> int:
     return SEED_OFFSET.get(machine.split("-")[0], 0) + int(seed)
 
+
 # Named correction recipes. Values not given use CorrectionSettings defaults.
 RECIPES: dict[str, dict | None] = {
     "pre-aligned": None,  # no beam-based correction: the survey-aligned machine

@@ -64,7 +64,6 @@ from typing import Any, Iterable, Optional, Sequence
 
 import rclpy
 import rclpy.utilities
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.topic_or_service_is_hidden import topic_or_service_is_hidden
 

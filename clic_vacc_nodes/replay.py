@@ -27,7 +27,6 @@ import rclpy
 import rclpy.utilities
 import yaml
 from rclpy.duration import Duration
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import ReliabilityPolicy
 

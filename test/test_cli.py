@@ -20,7 +20,7 @@ def test_track_prints_emittance_along_the_linac_and_plots(tmp_path):
     r = run("track", "--set", SHORT, "--seed", "3", "--every", "50", "--out", str(tmp_path))
     assert r.returncode == 0, r.stderr
     assert "final gamma*eps" in r.stdout and "initial gamma*eps" in r.stdout
-    rows = [l for l in r.stdout.splitlines() if l.strip() and l.split()[0].replace(".", "").isdigit()]
+    rows = [ln for ln in r.stdout.splitlines() if ln.strip() and ln.split()[0].replace(".", "").isdigit()]
     assert len(rows) >= 3
     assert os.path.getsize(tmp_path / "track_A_seed3.png") > 10_000
 

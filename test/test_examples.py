@@ -38,8 +38,8 @@ def test_correct_example_compares_methods():
     r, dt = run("02_correct.py", "--methods", "one-to-one,DFS,DW")
     assert r.returncode == 0, r.stderr
     before = float(re.search(r"uncorrected final gamma eps_y (\S+) m rad", r.stdout).group(1))
-    final = {l.split()[0]: float(l.split()[1]) for l in r.stdout.splitlines()
-             if l.split() and l.split()[0] in ("one-to-one", "DFS", "DW")}
+    final = {ln.split()[0]: float(ln.split()[1]) for ln in r.stdout.splitlines()
+             if ln.split() and ln.split()[0] in ("one-to-one", "DFS", "DW")}
     assert set(final) == {"one-to-one", "DFS", "DW"}
     assert all(v < 0.01 * before for v in final.values())
     assert final["DW"] < final["one-to-one"]

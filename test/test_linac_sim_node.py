@@ -386,7 +386,6 @@ def _accepted(lis, topic, after_count):
 
 def test_setpoint_takes_effect_after_latency(machine_run, layout):
     lis = machine_run["listener"]
-    m = len(layout["corrector_names"])
     rev0, at0, x0, y0 = _readback(lis)
     n_acc = len(_accepted(lis, cv.TOPIC_SETPOINT_Y, 0))
     y = y0.copy()

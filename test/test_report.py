@@ -7,7 +7,6 @@ test covers logs written by linac_sim itself.
 """
 import json
 
-import numpy as np
 import pytest
 
 rclpy = pytest.importorskip("rclpy")
