@@ -48,6 +48,14 @@ def node_topic(topic: str) -> str:
     namespace it resolves to the TOPIC_* name itself."""
     return topic if topic == TOPIC_DIAGNOSTICS else topic.lstrip("/")
 
+
+def status_name(node, task: str) -> str:
+    """Name of a node's DiagnosticStatus for `task`: the node's namespace and
+    name, then the task (linac_sim/machine; linac_a/linac_sim/machine for
+    ``-r __ns:=/linac_a``), since /diagnostics is shared by every namespace."""
+    return f"{node.get_fully_qualified_name().lstrip('/')}/{task}"
+
+
 # ---------------------------------------------------------------------- QoS
 # Layout, configuration, readback, correction summary: a late joiner (or a
 # recorder / replay) gets the last message.

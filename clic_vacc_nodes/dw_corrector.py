@@ -188,7 +188,7 @@ class DwCorrector:
     def diag(self, level: bytes, message: str, **values):
         msg = DiagnosticArray()
         msg.header.stamp = self.node.get_clock().now().to_msg()
-        msg.status.append(DiagnosticStatus(level=level, name=f"{NODE_NAME}/run", message=message,
+        msg.status.append(DiagnosticStatus(level=level, name=cv.status_name(self.node, "run"), message=message,
                                            hardware_id="clic_vacc",
                                            values=[KeyValue(key=k, value=str(v)) for k, v in values.items()]))
         self.pub_diag.publish(msg)

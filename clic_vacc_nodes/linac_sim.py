@@ -265,7 +265,7 @@ class LinacSim(Node):
             self.destroy_subscription(self._status_sub)  # in the executor thread: safe
             return
         for st in msg.status:
-            if st.name != f"{NODE_NAME}/machine" or st.message != "running":
+            if not st.name.endswith("/machine") or st.message != "running":  # any machine's; bpm_topic decides
                 continue
             kv = {v.key: v.value for v in st.values}
             try:
@@ -305,7 +305,7 @@ class LinacSim(Node):
         return text if len(text) <= 200 else text[:197] + "..."
 
     def _reject(self, topic: str, reason: str, value: Any, after: int, level=DiagnosticStatus.ERROR) -> None:
-        self._diag(level, f"{NODE_NAME}/input", reason,
+        self._diag(level, cv.status_name(self, "input"), reason,
                    {"topic": topic, "value": self._value_text(value), "received_after_pulse": after})
         self.get_logger().warning(f"rejected {topic}: {reason}")
 
@@ -321,7 +321,7 @@ class LinacSim(Node):
             shown = dict(zip(value[0], value[1].tolist())) if kind == "named" else value
             self._reject(topic, str(exc), shown, self.control.frozen, level)
             return
-        self._diag(DiagnosticStatus.OK, f"{NODE_NAME}/input", f"accepted, effective at pulse {ch.effective}",
+        self._diag(DiagnosticStatus.OK, cv.status_name(self, "input"), f"accepted, effective at pulse {ch.effective}",
                    {"topic": topic, "value": self._value_text(ch.value), "received_after_pulse": ch.received_after,
                     "effective_pulse": ch.effective})
 
@@ -366,7 +366,7 @@ class LinacSim(Node):
         self._last_status_t, self._last_status_pulse, self._last_status_missed = now, self.pulses, self.missed_slots
         c = self.control
         s = c.state()
-        self._diag(DiagnosticStatus.OK, f"{NODE_NAME}/machine", "running", {
+        self._diag(DiagnosticStatus.OK, cv.status_name(self, "machine"), "running", {
             "pulse_id": self.pulses, "pulse_rate_hz": f"{rate:.1f}", "rate_hz_requested": self.rate_hz,
             "missed_pulses": self.missed_slots, "corrector_revision": s.corrector_revision,
             "bunch_population": s.bunch_population, "energy_offset": s.energy_offset,
@@ -382,7 +382,7 @@ class LinacSim(Node):
         self._publish_readback()
         others = self._others(own_publishers=1)
         if others:
-            self._diag(DiagnosticStatus.ERROR, f"{NODE_NAME}/machine", f"topics shared: {others}", {})
+            self._diag(DiagnosticStatus.ERROR, cv.status_name(self, "machine"), f"topics shared: {others}", {})
             if others != self._shared_reported:
                 self.get_logger().error(f"another machine shares the topics: {others}")
         self._shared_reported = others

@@ -262,11 +262,11 @@ class RosMachine(MachineInterface):
         else's, even if ours overrides it before any pulse shows it."""
         now = time.monotonic()
         for st in msg.status:
-            if not st.name.startswith("linac_sim"):
-                continue
             kv = {v.key: v.value for v in st.values}
             topic = kv.get("topic", "")
-            if st.level == DiagnosticStatus.OK and topic in self._foreign_kind:
+            if topic not in self._foreign_kind:
+                continue  # not about a request topic of our machine (another namespace's machine, a status)
+            if st.level == DiagnosticStatus.OK:
                 with self._cond:
                     if not self._connected or int(kv.get("received_after_pulse", -1)) < self._connect_pulse:
                         continue  # before our time
@@ -288,7 +288,7 @@ class RosMachine(MachineInterface):
     def _report(self, level: bytes, message: str, **values) -> None:
         msg = DiagnosticArray()
         msg.header.stamp = self.node.get_clock().now().to_msg()
-        msg.status.append(DiagnosticStatus(level=level, name=f"{self.node.get_name()}/ros_machine",
+        msg.status.append(DiagnosticStatus(level=level, name=cv.status_name(self.node, "ros_machine"),
                                            message=message, hardware_id="clic_vacc",
                                            values=[KeyValue(key=k, value=str(v)) for k, v in values.items()]))
         try:

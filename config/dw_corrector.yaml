@@ -4,7 +4,8 @@
 # The names and defaults mirror clic_vacc.correction.CorrectionSettings (the
 # seed's DW set-up, measured responses); timeout_s and linger_s belong to the
 # node. Doubles need a decimal point (ROS 2 refuses an integer for a double).
-dw_corrector:
+# "/**/dw_corrector": the node in any namespace (see config/linac_sim.yaml).
+/**/dw_corrector:
   ros__parameters:
     method: "DW"                    # correction method: one-to-one, DFS, DFS-quad, WFS, MW, MW+DF, DW
     response: "measured"            # 'measured' (kick each corrector +-dtheta, central difference) or 'model' (wake-free design optics)

@@ -4,7 +4,9 @@
 # Every value here is the node's default; see `linac_sim --help` and
 # msg_docs/topics.md. Doubles must be written with a decimal point: ROS 2
 # refuses an integer for a double parameter.
-linac_sim:
+# "/**/linac_sim": the node in any namespace (a plain "linac_sim" key means
+# /linac_sim only, and rcl would ignore the file under -r __ns:=/linac_a).
+/**/linac_sim:
   ros__parameters:
     machine: "A"              # 'A', 'B', 'C' or a path to a machine YAML file
     seed: 0                   # misalignment seed (and BPM noise stream)

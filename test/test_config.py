@@ -79,7 +79,7 @@ def test_dw_corrector_params_file_matches_the_correction_settings(repo_root):
     from clic_vacc.correction import setting_docs
 
     doc = yaml.safe_load((repo_root / "config" / "dw_corrector.yaml").read_text())
-    params = doc["dw_corrector"]["ros__parameters"]
+    params = doc["/**/dw_corrector"]["ros__parameters"]
     for d in setting_docs():
         assert d["name"] in params, f"{d['name']} missing from config/dw_corrector.yaml"
         value, default = params[d["name"]], d["default"]
