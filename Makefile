@@ -47,7 +47,7 @@ RUN_ENV := env -u ROS_LOCALHOST_ONLY \
 	MPLBACKEND=Agg \
 	PATH=$(VENV)/bin:$(PATH)
 
-.PHONY: all venv build test test-ws demo track bench clean env
+.PHONY: all venv build test test-ws test-ws-ci demo track bench clean env
 
 all: test
 
@@ -104,7 +104,10 @@ test: build
 # `colcon build && colcon test`), then `colcon test-result --verbose`.
 # Fails on a failed build, a failed test, or no test results at all.
 # WS_PYTEST_ARGS selects tests (colcon test --pytest-args); empty runs the
-# whole suite.  CI runs the subset WS_CI_TESTS (see .ci/run).
+# whole suite.  CI (`make test-ws-ci`, .ci/run) runs the subset WS_CI_TESTS:
+# the layout, linter and ROS end-to-end tests, where the workspace layout
+# matters (the rest is ROS-free physics, the same in both layouts; both in
+# full would take about twice `make test` on 2 cores).
 # WS=DIR: that workspace (its src/clic_vacc must not exist yet) instead of
 # a new temporary directory, which is left for inspection.
 WS ?=
@@ -127,6 +130,9 @@ test-ws: venv
 	n=$$(grep -ho 'tests="[0-9]*"' build/clic_vacc/pytest.xml | head -1 | tr -dc 0-9); \
 	[ "$${n:-0}" -gt 0 ] || { echo "error: colcon test ran no tests" >&2; exit 1; }; \
 	echo "workspace tests: $$n, all passed ($$ws)"
+
+test-ws-ci:
+	$(MAKE) test-ws WS_PYTEST_ARGS="$(WS_CI_TESTS)"
 
 # The main job: linac_sim + dw_corrector (full DW on machine A from measured
 # responses) as separate ROS processes, every topic logged to MCAP, then plots.
