@@ -49,6 +49,13 @@ def node_topic(topic: str) -> str:
     return topic if topic == TOPIC_DIAGNOSTICS else topic.lstrip("/")
 
 
+def value_text(value) -> str:
+    """A request value as the machine's `input` statuses show it (`value`):
+    the repr of the value (an array as a list), cut to 200 characters."""
+    text = repr(value.tolist() if isinstance(value, np.ndarray) else value)
+    return text if len(text) <= 200 else text[:197] + "..."
+
+
 def status_name(node, task: str) -> str:
     """Name of a node's DiagnosticStatus for `task`: the node's namespace and
     name, then the task (linac_sim/machine; linac_a/linac_sim/machine for

@@ -301,8 +301,7 @@ class LinacSim(Node):
 
     @staticmethod
     def _value_text(value: Any) -> str:
-        text = repr(value.tolist() if isinstance(value, np.ndarray) else value)
-        return text if len(text) <= 200 else text[:197] + "..."
+        return cv.value_text(value)
 
     def _reject(self, topic: str, reason: str, value: Any, after: int, level=DiagnosticStatus.ERROR) -> None:
         self._diag(level, cv.status_name(self, "input"), reason,

@@ -46,7 +46,7 @@ import dataclasses
 import json
 import threading
 import time
-from collections import Counter
+from collections import Counter, defaultdict
 from typing import Callable
 
 import numpy as np
@@ -87,6 +87,16 @@ class StopRequested(Exception):
     """The caller asked to stop (its stop() returned True) during a wait."""
 
 
+def _request_value_text(topic: str, msg) -> str:
+    """What the machine's acceptance of request `msg` on (resolved) `topic`
+    shows as its value (the validated value: quad scaling is a pair)."""
+    if topic.endswith(cv.TOPIC_QUAD_SCALING):
+        return cv.value_text(tuple(float(v) for v in msg.data))
+    if isinstance(msg, Float64MultiArray):
+        return cv.value_text(np.asarray(msg.data, dtype=float))
+    return cv.value_text(float(msg.data) if isinstance(msg, Float64) else msg.data)
+
+
 class RosMachine(MachineInterface):
     """MachineInterface over the clic_vacc topics (msg_docs/topics.md).
 
@@ -122,6 +132,9 @@ class RosMachine(MachineInterface):
         self._pending = None  # confirmation of a request a stop interrupted (finish_pending)
         self._sent: Counter[str] = Counter()  # requests published, per topic
         self._accepted: Counter[str] = Counter()  # requests the machine accepted after we connected, per topic
+        # their values (cv.value_text), per topic: which acceptance was not ours (_on_diag)
+        self._sent_values: defaultdict[str, list[str]] = defaultdict(list)
+        self._accepted_values: defaultdict[str, list[tuple[str, str]]] = defaultdict(list)  # (value, effective)
 
         t = {k: cv.node_topic(k) for k in (cv.TOPIC_SETPOINT_X, cv.TOPIC_SETPOINT_Y, cv.TOPIC_POPULATION,
                                              cv.TOPIC_ENERGY_OFFSET, cv.TOPIC_ENERGY_OFFSET_MODE,
@@ -271,10 +284,12 @@ class RosMachine(MachineInterface):
                     if not self._connected or int(kv.get("received_after_pulse", -1)) < self._connect_pulse:
                         continue  # before our time
                     self._accepted[topic] += 1
+                    self._accepted_values[topic].append((kv.get("value", "?"), kv.get("effective_pulse", "?")))
                     if self._accepted[topic] > self._sent[topic]:
+                        value, effective = self._not_ours(topic)
                         self.matcher.report(self._foreign_kind[topic], (
-                            f"a request on {topic} that we did not send ({kv.get('value', '?')}) was accepted by the "
-                            f"machine, effective at pulse {kv.get('effective_pulse', '?')}: someone else is changing "
+                            f"a request on {topic} that we did not send ({value}) was accepted by the "
+                            f"machine, effective at pulse {effective}: someone else is changing "
                             f"the machine ({self._foreign_kind[topic]})"))
                     self._cond.notify_all()
                 continue
@@ -284,6 +299,20 @@ class RosMachine(MachineInterface):
                 self._rejections.append((now, kv.get("topic", ""), st.message))
                 del self._rejections[:-100]
                 self._cond.notify_all()
+
+    def _not_ours(self, topic: str) -> tuple[str, str]:
+        """(value, effective pulse) of an acceptance on `topic` whose value we
+        never sent: the count tips on whichever acceptance arrives last, which
+        may be ours when someone else's came while ours was on its way. The
+        last acceptance if the values do not tell."""
+        ours = list(self._sent_values[topic])
+        foreign = []
+        for value, effective in self._accepted_values[topic]:
+            if value in ours:
+                ours.remove(value)
+            else:
+                foreign.append((value, effective))
+        return foreign[-1] if foreign else self._accepted_values[topic][-1]
 
     def _report(self, level: bytes, message: str, **values) -> None:
         msg = DiagnosticArray()
@@ -418,6 +447,7 @@ class RosMachine(MachineInterface):
         """Publish one request, counted first (see `_on_diag`); -> its topic."""
         with self._cond:
             self._sent[pub.topic_name] += 1
+            self._sent_values[pub.topic_name].append(_request_value_text(pub.topic_name, msg))
         pub.publish(msg)
         return pub.topic_name
 
