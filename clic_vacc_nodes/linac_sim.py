@@ -358,7 +358,7 @@ class LinacSim(Node):
             self.destroy_subscription(self._status_sub)  # in the executor thread: safe
             return
         for st in msg.status:
-            if st.name != f"{NODE_NAME}/machine" or st.message != "running":
+            if not st.name.endswith("/machine") or st.message != "running":  # any machine's; bpm_topic decides
                 continue
             kv = {v.key: v.value for v in st.values}
             try:
@@ -410,8 +410,7 @@ class LinacSim(Node):
 
     @staticmethod
     def _value_text(value: Any) -> str:
-        text = repr(value.tolist() if isinstance(value, np.ndarray) else value)
-        return text if len(text) <= 200 else text[:197] + "..."
+        return cv.value_text(value)
 
     def _reject(self, topic: str, reason: str, value: Any, after: int, level: str = "ERROR",
                 stage: str = "arrival") -> None:
@@ -482,7 +481,7 @@ class LinacSim(Node):
         rate_text = f"{rate:.1f} Hz" + (f" of {self.rate_hz:g} Hz requested" if self.rate_hz else " (free running)")
         # one status per component, all in one array (as diagnostic aggregators expect)
         self._diag_array([
-            (OK, f"{NODE_NAME}/machine", "running", {
+            (OK, cv.status_name(self, "machine"), "running", {
                 "pulse_id": self.pulses, "pulse_rate_hz": f"{rate:.1f}", "rate_hz_requested": self.rate_hz,
                 "missed_pulses": self.missed_slots, "corrector_revision": s.corrector_revision,
                 "bunch_population": s.bunch_population, "energy_offset": s.energy_offset,
@@ -491,14 +490,14 @@ class LinacSim(Node):
                 "pending_changes": c.pending(), "accepted_total": c.accepted, "rejected_total": c.rejected,
                 "models_pending": pending_models, "started_at_ns": self._started_ns,
                 "bpm_topic": self.bpm_topics[0]}),
-            (WARN if missed else OK, f"{NODE_NAME}/pulse_loop",
+            (WARN if missed else OK, cv.status_name(self, "pulse_loop"),
              (f"missed {missed} pulse slots: " if missed else "") + rate_text, {
                  "pulse_rate_hz": f"{rate:.1f}", "rate_hz_requested": self.rate_hz, "missed_pulses": self.missed_slots,
                  "missed_last_period": missed, "machine_time_s": f"{self.machine_time.ns(self.pulses) * 1e-9:.6f}"}),
-            (OK, f"{NODE_NAME}/model_builder",
+            (OK, cv.status_name(self, "model_builder"),
              f"{pending_models} linear model(s) waiting or building" if pending_models else "idle", {
                  "models_pending": pending_models, "models_built": self.machine.conditions.builds}),
-            (WARN if rejections else OK, f"{NODE_NAME}/requests",
+            (WARN if rejections else OK, cv.status_name(self, "requests"),
              f"{len(rejections)} rejected in the last period, last: {rejections[-1]}" if rejections else
              "no rejection in the last period", {
                  "accepted_total": c.accepted, "rejected_total": c.rejected, "pending_changes": c.pending(),
@@ -511,7 +510,7 @@ class LinacSim(Node):
         self._publish_readback()
         others = self._others(own_publishers=1)
         if others:
-            self._diag(DiagnosticStatus.ERROR, f"{NODE_NAME}/machine", f"topics shared: {others}", {})
+            self._diag(DiagnosticStatus.ERROR, cv.status_name(self, "machine"), f"topics shared: {others}", {})
             if others != self._shared_reported:
                 self.get_logger().error(f"another machine shares the topics: {others}")
         self._shared_reported = others
