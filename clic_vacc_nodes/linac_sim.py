@@ -400,7 +400,7 @@ class LinacSim(Node):
 
     def _ack(self, topic: str, accepted: bool, reason: str, value: Any, after: int, effective: int | None = None,
              level: str = "OK", stage: str = "arrival") -> None:
-        """One acknowledgement on /clic/request_ack (msg_docs/topics.md)."""
+        """Publish one acknowledgement on the request_ack topic (msg_docs/topics.md)."""
         doc = {"topic": topic, "accepted": accepted, "level": level, "reason": reason, "stage": stage,
                "received_after_pulse": after, "effective_pulse": effective, "value": self._value_text(value)}
         with self._ack_lock:

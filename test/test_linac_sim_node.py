@@ -557,7 +557,8 @@ def test_acks_on_their_own_topic_and_one_status_per_component(machine_run, layou
     arr = lis.wait_for(periodic, 5, "the periodic status")
     names = [st.name for st in arr.status]
     assert names == ["linac_sim/machine", "linac_sim/pulse_loop", "linac_sim/model_builder", "linac_sim/requests"]
-    assert {st.hardware_id for st in arr.status} == {f"clic_vacc/{yaml.safe_load(lis.latest(cv.TOPIC_MACHINE_CONFIG).data)['machine']}"}
+    machine = yaml.safe_load(lis.latest(cv.TOPIC_MACHINE_CONFIG).data)["machine"]
+    assert {st.hardware_id for st in arr.status} == {f"clic_vacc/{machine}"}
     req = {v.key: v.value for v in arr.status[3].values}
     assert int(req["rejected_total"]) >= 1 and req["ack_topic"] == cv.TOPIC_REQUEST_ACK
     # no per-request status on /diagnostics any more

@@ -8,6 +8,8 @@ import json
 import os
 import re
 
+import pytest
+
 import clic_vacc
 from clic_vacc import study
 from clic_vacc.study import (RECIPES, Task, failed_result, is_failed, load_results, make_tasks, pending_tasks,
