@@ -28,6 +28,7 @@ Environment layout (kept in step with the Makefile):
 from __future__ import annotations
 
 import os
+import re
 import sys
 from pathlib import Path
 
@@ -183,3 +184,18 @@ def shebang_interpreter(path: Path) -> str:
     if not first.startswith("#!"):
         raise Ros2RunError(f"{path} has no #! line: {first!r}")
     return first[2:].strip().split()[0]
+
+
+# rclpy (Jazzy) at interpreter exit after SIGINT: the KeyboardInterrupt that its
+# handler chains to can land inside Future.__init__ of a Task the executor is
+# building; the half-built Task's __del__ then prints this at garbage collection.
+# It is rclpy's, after our clean shutdown; any other traceback is ours.
+_RCLPY_TASK_DEL = re.compile(
+    r"Exception ignored in: <function Future\.__del__ at 0x[0-9a-f]+>\n"
+    r"Traceback \(most recent call last\):\n(?:[ \t].*\n)+"
+    r"AttributeError: 'Task' object has no attribute '_exception'\n")
+
+
+def has_traceback(log: str) -> bool:
+    """A Python traceback in a node's output, other than rclpy's half-built-Task one."""
+    return "Traceback" in _RCLPY_TASK_DEL.sub("", log)

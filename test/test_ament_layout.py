@@ -170,3 +170,17 @@ def test_setup_cfg_script_dirs():
 
 def test_resource_marker_in_source():
     assert (REPO_ROOT / "resource" / PACKAGE).is_file()
+
+
+def test_only_rclpys_half_built_task_message_is_forgiven():
+    """has_traceback forgives exactly rclpy's GC message after SIGINT, nothing else."""
+    rclpy_noise = ("Exception ignored in: <function Future.__del__ at 0x7f1eca475440>\n"
+                   "Traceback (most recent call last):\n"
+                   '  File "/venv/lib/python3.11/site-packages/rclpy/task.py", line 56, in __del__\n'
+                   "    if self._exception is not None and not self._exception_fetched:\n"
+                   "       ^^^^^^^^^^^^^^^\n"
+                   "AttributeError: 'Task' object has no attribute '_exception'\n")
+    ours = 'Traceback (most recent call last):\n  File "x.py", line 1, in f\nValueError: bad\n'
+    assert not ros_helpers.has_traceback("[INFO] start\n" + rclpy_noise + "linac_sim: stopped\n")
+    assert ros_helpers.has_traceback("[INFO] start\n" + rclpy_noise + ours)
+    assert ros_helpers.has_traceback(rclpy_noise.replace("'_exception'", "'_state'"))

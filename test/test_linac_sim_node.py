@@ -248,7 +248,7 @@ def running_machine(tmp: Path, params: dict, listen=(), name: str = "test_listen
             log = proc.log_path.read_text()
             expected = run["expected_rc"] if listener is not None else 0
             assert rc == expected, f"linac_sim exit {rc}\n{log[-3000:]}"
-            assert "Traceback" not in log, log[-3000:]
+            assert not ros_helpers.has_traceback(log), log[-3000:]
 
 
 # --------------------------------------------------------------- fixtures

@@ -101,7 +101,7 @@ def test_two_namespaced_machines_and_correctors_in_one_domain(tmp_path):
     sim_logs = {ns: sim.log_path.read_text() for ns, sim in sims.items()}
     for ns, rc in rcs.items():
         assert rc == 0, f"linac_sim under {ns} exit {rc}\n{sim_logs[ns][-3000:]}"
-        assert "refusing" not in sim_logs[ns] and "Traceback" not in sim_logs[ns], sim_logs[ns][-3000:]
+        assert "refusing" not in sim_logs[ns] and not ros_helpers.has_traceback(sim_logs[ns]), sim_logs[ns][-3000:]
 
     for ns in PAIRS:
         s, (rev, _, rx, ry) = summaries[ns], readbacks[ns]
