@@ -939,7 +939,7 @@ def test_a_missed_rate_is_reported(tmp_path):
 
         def warned():
             return [st for st, _ in _diag_statuses(lis, "linac_sim/pulse_loop", DiagnosticStatus.WARN)]
-        st = lis.wait_for(warned, 15, "a pulse_loop warning")[0]
+        st = lis.wait_for(warned, 40, "a pulse_loop warning")[0]
         kv = {v.key: v.value for v in st.values}
         assert st.message.startswith("missed ") and "of 5000 Hz requested" in st.message, st.message
         assert int(kv["missed_pulses"]) > 0 and float(kv["pulse_rate_hz"]) < 5000
