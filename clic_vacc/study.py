@@ -311,6 +311,8 @@ def completed(results: list[dict]) -> list[dict]:
 
 def summarize(results: list[dict]) -> list[dict]:
     """Median, 10th and 90th percentile of final gamma eps_y per (machine, recipe, resolution)."""
+    from .tables import percentile  # lost machines as inf, as in the reproduction tables
+
     groups: dict[tuple, list[dict]] = {}
     for r in completed(results):
         groups.setdefault((r["machine"], r["recipe"], r["bpm_resolution"],
@@ -319,8 +321,8 @@ def summarize(results: list[dict]) -> list[dict]:
     for (machine, recipe, res, ov), rs in sorted(groups.items()):
         ey = np.array([np.inf if r["emittance_y"] is None else r["emittance_y"] for r in rs])
         rows.append(dict(machine=machine, recipe=recipe, bpm_resolution=res, overrides=json.loads(ov),
-                         n=len(rs), median=float(np.median(ey)), p10=float(np.percentile(ey, 10)),
-                         p90=float(np.percentile(ey, 90)), lost=int(np.sum(~np.isfinite(ey))),
+                         n=len(rs), median=float(np.median(ey)), p10=percentile(ey, 10),
+                         p90=percentile(ey, 90), lost=int(np.sum(~np.isfinite(ey))),
                          initial=float(rs[0]["emittance_y_initial"]),
                          windows=float(np.median([r["windows"] for r in rs])),
                          pulses=float(np.median([r["pulses"] for r in rs])),
