@@ -929,23 +929,40 @@ def test_ros_machine_names_foreign_correctors_second_publisher_and_node_name(mac
 
 
 def test_a_missed_rate_is_reported(tmp_path):
-    """A rate the machine cannot make (a fully tracked profile every pulse at
-    5 kHz): WARN on linac_sim/pulse_loop with the slots missed, the machine
-    status counts them, and the log says so every period."""
+    """A machine that falls behind its rate: WARN on linac_sim/pulse_loop with
+    the slots missed, the machine status counts them, and the log says so.
+    The stall is made from outside (SIGSTOP for 1 s at 100 Hz), so it does
+    not depend on how fast the box is: the test used to request 5 kHz of the
+    short linac, which a faster box (CI) made, and then it never warned. The
+    loop catches up MAX_LAG_S (0.2 s) of slots and skips the rest: about 80."""
+    import signal
+
+    rate, stall_s = 100.0, 1.0
     machine_yaml = write_short_machine(tmp_path)
-    params = dict(machine=str(machine_yaml), seed=SEED, rate_hz=5000.0, truth_profile_every=1)
+    params = dict(machine=str(machine_yaml), seed=SEED, rate_hz=rate)
     with running_machine(tmp_path, params, [(cv.TOPIC_DIAGNOSTICS, DiagnosticArray, cv.DIAGNOSTICS_QOS)]) as run:
-        lis = run["listener"]
+        lis, proc = run["listener"], run["proc"]
+        lis.wait_for(lambda: [st for st, kv in _diag_statuses(lis, "linac_sim/pulse_loop")
+                              if float(kv["pulse_rate_hz"]) > 0], 20, "the machine pulsing")
+        # the first pulses may miss a slot or two (warm-up): count from here
+        before = int(_diag_statuses(lis, "linac_sim/machine")[-1][1]["missed_pulses"])
+        n_warned = len(_diag_statuses(lis, "linac_sim/pulse_loop", DiagnosticStatus.WARN))
+        os.kill(proc.pid, signal.SIGSTOP)
+        try:
+            time.sleep(stall_s)
+        finally:
+            os.kill(proc.pid, signal.SIGCONT)
 
         def warned():
-            return [st for st, _ in _diag_statuses(lis, "linac_sim/pulse_loop", DiagnosticStatus.WARN)]
-        st = lis.wait_for(warned, 40, "a pulse_loop warning")[0]
+            return [st for st, _ in _diag_statuses(lis, "linac_sim/pulse_loop", DiagnosticStatus.WARN)][n_warned:]
+        st = lis.wait_for(warned, 10, "a pulse_loop warning")[0]
         kv = {v.key: v.value for v in st.values}
-        assert st.message.startswith("missed ") and "of 5000 Hz requested" in st.message, st.message
-        assert int(kv["missed_pulses"]) > 0 and float(kv["pulse_rate_hz"]) < 5000
+        assert st.message.startswith("missed ") and "of 100 Hz requested" in st.message, st.message
+        expected = (stall_s - 0.2) * rate  # MAX_LAG_S of the stall is caught up
+        assert 0.6 * expected <= int(kv["missed_pulses"]) - before <= 1.3 * expected, (before, st.message)
         machine = _diag_statuses(lis, "linac_sim/machine", DiagnosticStatus.OK)[-1][1]
-        assert int(machine["missed_pulses"]) > 0
-        lis.wait_for(lambda: "pulse slots in the last" in run["proc"].log_path.read_text(), 10, "the log warning")
+        assert int(machine["missed_pulses"]) == int(kv["missed_pulses"])
+        lis.wait_for(lambda: "pulse slots in the last" in proc.log_path.read_text(), 10, "the log warning")
 
 
 def test_flood_of_new_conditions_never_stalls_the_pulse_loop(tmp_path):
