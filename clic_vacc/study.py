@@ -227,11 +227,18 @@ def latest_per_task(results: list[dict]) -> list[dict]:
     completed one in file order (else the last failure). A study resumed under a new
     key (another version, an edited recipe) appends the same task again; tables and
     plots must count it once."""
+    def task_id(r):
+        return Task(machine=r["machine"], recipe=r["recipe"], seed=r["seed"], bpm_resolution=r["bpm_resolution"],
+                    overrides=r.get("overrides") or {}, machine_overrides=r.get("machine_overrides") or {}).task_id
+    return _latest_by(results, task_id)
+
+
+def _latest_by(results: list[dict], key_of) -> list[dict]:
+    """One record per key_of(record): the last completed one in file order, else
+    the last failure (a retried failure's new record replaces the old one)."""
     latest: dict[str, dict] = {}
     for r in results:
-        t = Task(machine=r["machine"], recipe=r["recipe"], seed=r["seed"], bpm_resolution=r["bpm_resolution"],
-                 overrides=r.get("overrides") or {}, machine_overrides=r.get("machine_overrides") or {})
-        k = t.task_id
+        k = key_of(r)
         if k not in latest or not is_failed(r) or is_failed(latest[k]):
             latest[k] = r
     return list(latest.values())
@@ -252,12 +259,7 @@ def run_study(tasks: list[Task], out_dir: str, workers: int | None = None, sched
     if todo:
         _execute(todo, path, workers, scheduler, progress_bar)
     keys = {t.key for t in tasks}
-    latest: dict[str, dict] = {}
-    for r in load_results(path):  # in file order: a retried failure's new record replaces the old one
-        k = r.get("key")
-        if k in keys and (k not in latest or is_failed(latest[k])):
-            latest[k] = r
-    return list(latest.values())
+    return _latest_by([r for r in load_results(path) if r.get("key") in keys], lambda r: r["key"])
 
 
 def _execute(todo, path, workers, scheduler, progress_bar):
