@@ -402,15 +402,11 @@ class LinacSim(Node):
              level: str = "OK", stage: str = "arrival") -> None:
         """Publish one acknowledgement on the request_ack topic (msg_docs/topics.md)."""
         doc = {"topic": topic, "accepted": accepted, "level": level, "reason": reason, "stage": stage,
-               "received_after_pulse": after, "effective_pulse": effective, "value": self._value_text(value)}
+               "received_after_pulse": after, "effective_pulse": effective, "value": cv.value_text(value)}
         with self._ack_lock:
             if not accepted:
                 self._rejections_since_status.append(f"{topic}: {reason}")
             self.pub_ack.publish(String(data=json.dumps(doc)))
-
-    @staticmethod
-    def _value_text(value: Any) -> str:
-        return cv.value_text(value)
 
     def _reject(self, topic: str, reason: str, value: Any, after: int, level: str = "ERROR",
                 stage: str = "arrival") -> None:

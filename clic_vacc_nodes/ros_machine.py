@@ -46,7 +46,7 @@ import dataclasses
 import json
 import threading
 import time
-from collections import Counter, defaultdict
+from collections import defaultdict
 from typing import Callable
 
 import numpy as np
@@ -130,11 +130,11 @@ class RosMachine(MachineInterface):
         self._acquired = 0
         self._requests = 0  # applied requests (setpoint or condition changes)
         self._pending = None  # confirmation of a request a stop interrupted (finish_pending)
-        self._sent: Counter[str] = Counter()  # requests published, per topic
-        self._accepted: Counter[str] = Counter()  # requests the machine accepted after we connected, per topic
-        # their values (cv.value_text), per topic: which acceptance was not ours (_on_diag)
+        # per topic: the values (cv.value_text) of the requests published, and
+        # (value, effective pulse) of those the machine accepted after we
+        # connected; more accepted than sent is someone else's (_on_diag)
         self._sent_values: defaultdict[str, list[str]] = defaultdict(list)
-        self._accepted_values: defaultdict[str, list[tuple[str, str]]] = defaultdict(list)  # (value, effective)
+        self._accepted_values: defaultdict[str, list[tuple[str, str]]] = defaultdict(list)
 
         t = {k: cv.node_topic(k) for k in (cv.TOPIC_SETPOINT_X, cv.TOPIC_SETPOINT_Y, cv.TOPIC_POPULATION,
                                              cv.TOPIC_ENERGY_OFFSET, cv.TOPIC_ENERGY_OFFSET_MODE,
@@ -286,9 +286,8 @@ class RosMachine(MachineInterface):
             if accepted and topic in self._foreign_kind:
                 if not self._connected or after < self._connect_pulse:
                     return  # before our time
-                self._accepted[topic] += 1
                 self._accepted_values[topic].append((str(ack.get("value", "?")), str(ack.get("effective_pulse", "?"))))
-                if self._accepted[topic] > self._sent[topic]:
+                if len(self._accepted_values[topic]) > len(self._sent_values[topic]):
                     value, effective = self._not_ours(topic)
                     self.matcher.report(self._foreign_kind[topic], (
                         f"a request on {topic} that we did not send ({value}) was accepted by the "
@@ -445,7 +444,6 @@ class RosMachine(MachineInterface):
     def _request(self, pub, msg) -> str:
         """Publish one request, counted first (see `_on_diag`); -> its topic."""
         with self._cond:
-            self._sent[pub.topic_name] += 1
             self._sent_values[pub.topic_name].append(_request_value_text(pub.topic_name, msg))
         pub.publish(msg)
         return pub.topic_name
