@@ -138,10 +138,10 @@ def cmd_study(args) -> int:
 
 
 def cmd_summary(args) -> int:
-    from .study import latest_per_task, load_results, plot_study, write_summary
+    from .study import plot_study, study_results, write_summary
 
     _file_backend()
-    results = latest_per_task(load_results(os.path.join(args.out, "results.jsonl")))
+    results = study_results(args.out)
     files = write_summary(results, args.out) + plot_study(results, args.out)
     print(open(files[2], encoding="utf-8").read())
     return 0
@@ -264,7 +264,7 @@ def cmd_figures(args) -> int:
     from .machine import Machine
     from .report import save_figure
     from .seed_facts import fig1_trajectories
-    from .study import completed, latest_per_task, load_results, machine_seed
+    from .study import completed, machine_seed, study_results
 
     os.makedirs(args.out, exist_ok=True)
     written = []
@@ -275,8 +275,7 @@ def cmd_figures(args) -> int:
         figures.fig1(s, u10, u0, ax=ax)
         ax.set_title(f"machine {name} (seed {args.seed}), uncorrected: " + ax.get_title().split(": ", 1)[-1])
         written.append(save_figure(fig, args.out, f"fig1_{name}.png"))
-    results = completed(latest_per_task([r for d in args.study
-                                         for r in load_results(os.path.join(d, "results.jsonl"))]))
+    results = completed(study_results(*args.study))
     by = {}
     for r in results:
         if r.get("overrides") or r.get("machine_overrides") or r["bpm_resolution"] != args.resolution:
@@ -297,10 +296,10 @@ def cmd_figures(args) -> int:
 
 def cmd_tables(args) -> int:
     """Markdown tables of study results beside the seed's numbers."""
-    from .study import latest_per_task, load_results
+    from .study import study_results
     from .tables import reproduction_table
 
-    results = latest_per_task([r for d in args.study for r in load_results(os.path.join(d, "results.jsonl"))])
+    results = study_results(*args.study)
     if args.machines:
         results = [r for r in results if r["machine"] in args.machines.split(",")]
     print(reproduction_table(results))

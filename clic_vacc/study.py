@@ -233,6 +233,12 @@ def latest_per_task(results: list[dict]) -> list[dict]:
     return _latest_by(results, task_id)
 
 
+def study_results(*out_dirs: str) -> list[dict]:
+    """The results of one or more study directories (their results.jsonl),
+    each task counted once (`latest_per_task`)."""
+    return latest_per_task([r for d in out_dirs for r in load_results(os.path.join(d, "results.jsonl"))])
+
+
 def _latest_by(results: list[dict], key_of) -> list[dict]:
     """One record per key_of(record): the last completed one in file order, else
     the last failure (a retried failure's new record replaces the old one)."""
