@@ -937,6 +937,8 @@ def test_a_missed_rate_is_reported(tmp_path):
     loop catches up MAX_LAG_S (0.2 s) of slots and skips the rest: about 80."""
     import signal
 
+    from clic_vacc_nodes.linac_sim import MAX_LAG_S
+
     rate, stall_s = 100.0, 1.0
     machine_yaml = write_short_machine(tmp_path)
     params = dict(machine=str(machine_yaml), seed=SEED, rate_hz=rate)
@@ -958,7 +960,7 @@ def test_a_missed_rate_is_reported(tmp_path):
         st = lis.wait_for(warned, 10, "a pulse_loop warning")[0]
         kv = {v.key: v.value for v in st.values}
         assert st.message.startswith("missed ") and "of 100 Hz requested" in st.message, st.message
-        expected = (stall_s - 0.2) * rate  # MAX_LAG_S of the stall is caught up
+        expected = (stall_s - MAX_LAG_S) * rate  # MAX_LAG_S of the stall is caught up
         assert 0.6 * expected <= int(kv["missed_pulses"]) - before <= 1.3 * expected, (before, st.message)
         machine = _diag_statuses(lis, "linac_sim/machine", DiagnosticStatus.OK)[-1][1]
         assert int(machine["missed_pulses"]) == int(kv["missed_pulses"])
