@@ -23,7 +23,8 @@ import numpy as np
 import pytest
 
 import ros_helpers
-from test_linac_sim_node import Listener, node_command, start_process, stop_process, write_short_machine
+from test_linac_sim_node import (Listener, _diag_statuses, node_command, start_process, stop_process,
+                                 write_short_machine)
 
 rclpy = pytest.importorskip("rclpy")
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus  # noqa: E402
@@ -41,11 +42,6 @@ RUN_TIMEOUT_S = 600
 
 def _topic(ns: str, topic: str) -> str:
     return ns + topic  # what cv.node_topic(topic) resolves to under `ns`
-
-
-def _statuses(lis, name: str, level=None):
-    return [(st, {v.key: v.value for v in st.values}) for a in lis.snapshot(cv.TOPIC_DIAGNOSTICS)
-            for st in a.status if st.name == name and (level is None or st.level == level)]
 
 
 def test_two_namespaced_machines_and_correctors_in_one_domain(tmp_path):
@@ -117,13 +113,13 @@ def test_two_namespaced_machines_and_correctors_in_one_domain(tmp_path):
         accepted = [a["topic"] for a in acks if a["accepted"]]
         assert accepted and all(t.startswith(f"{ns}/clic/") for t in accepted), accepted
         assert not [a for a in acks if not a["accepted"]], acks
-        running = _statuses(lis, f"{me}/linac_sim/machine")
+        running = _diag_statuses(lis, f"{me}/linac_sim/machine")
         assert running and all(kv.get("bpm_topic") == _topic(ns, cv.TOPIC_BPM_X) for _, kv in running
                                if "bpm_topic" in kv)
         assert not [st.message for st, _ in running if st.level == DiagnosticStatus.ERROR], running
-        runs = [st.message for st, _ in _statuses(lis, f"{me}/dw_corrector/run")]
+        runs = [st.message for st, _ in _diag_statuses(lis, f"{me}/dw_corrector/run")]
         assert any(m.startswith("correction done") for m in runs), runs
-        assert not _statuses(lis, f"{me}/dw_corrector/ros_machine", DiagnosticStatus.ERROR)
+        assert not _diag_statuses(lis, f"{me}/dw_corrector/ros_machine", DiagnosticStatus.ERROR)
     a, b = (summaries[ns] for ns in PAIRS)
     assert not np.array_equal(np.array(a["kicks_y"]), np.array(b["kicks_y"]))  # two machines, two solutions
     names = {st.name for arr in lis.snapshot(cv.TOPIC_DIAGNOSTICS) for st in arr.status}
