@@ -404,7 +404,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 delay = next_tick - time.monotonic()
         return 0
 
-    return run_main(NODE_NAME, argv, body)
+    return run_main(NODE_NAME, argv, body, exit_if_threads_left=True)
 
 
 if __name__ == "__main__":

@@ -474,7 +474,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             time.sleep(0.05)
         return rc
 
-    return run_main(NODE_NAME, argv, body, own_signals=True)
+    return run_main(NODE_NAME, argv, body, own_signals=True, exit_if_threads_left=True)
 
 
 if __name__ == "__main__":

@@ -482,7 +482,7 @@ class LinacSim(Node):
                 return
             time.sleep(0.01)
 
-    def stop(self, timeout: float = 5.0) -> None:
+    def stop(self, timeout: float = 30.0) -> None:
         self._stop.set()
         self._wake.set()
         if self._thread is not None:
@@ -745,7 +745,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             session.spin(until=lambda: time.monotonic() >= deadline, period_s=0.05)
         return 1 if node.error is not None else 0
 
-    return run_main(NODE_NAME, argv, body)
+    return run_main(NODE_NAME, argv, body, exit_if_threads_left=True)
 
 
 if __name__ == "__main__":

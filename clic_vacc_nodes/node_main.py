@@ -21,8 +21,11 @@ signal cannot turn a clean exit into a traceback.
 from __future__ import annotations
 
 import contextlib
+import logging
 import os
 import sys
+import threading
+import time
 from typing import Callable, Sequence
 
 import rclpy
@@ -32,6 +35,7 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.signals import SignalHandlerOptions
 
 EXIT_OK, EXIT_ERROR, EXIT_PARAMS = 0, 1, 2
+THREAD_GRACE_S = 2.0  # [s] for threads to end by themselves after the shutdown
 
 
 class NodeExit(Exception):
@@ -121,12 +125,14 @@ def limit_thread_pools():
 
 
 def run_main(name: str, argv: Sequence[str], body: Callable[[Session], int], *,
-             own_signals: bool = False) -> int:
+             own_signals: bool = False, exit_if_threads_left: bool = False) -> int:
     """Init rclpy with argv, run body(session), shut down; -> exit status.
 
     own_signals: do not install rclpy's SIGINT/SIGTERM handlers (the body
     installs its own, e.g. dw_corrector's stop-after-this-step handler).
     Native thread pools are limited to one thread first (`limit_thread_pools`).
+    exit_if_threads_left: the process is this node's (its executable): end it
+    at once if a thread still runs after the shutdown (`_exit_if_threads_left`).
     """
     limit_thread_pools()
     rclpy.init(args=list(argv), signal_handler_options=SignalHandlerOptions.NO if own_signals
@@ -148,7 +154,32 @@ def run_main(name: str, argv: Sequence[str], body: Callable[[Session], int], *,
         rc = EXIT_ERROR
     finally:
         session._finish()
+    if exit_if_threads_left:
+        _exit_if_threads_left(name, rc)
     return rc
+
+
+def _exit_if_threads_left(name: str, rc: int) -> None:
+    """End the process now if a thread is still running after the shutdown.
+
+    A daemon thread can be inside native code that cannot be interrupted,
+    such as numba compiling a kernel for a linear-model build on a cold
+    cache (seen once: linac_sim aborted in LLVM while the interpreter tore
+    down the modules under it). Every close callback has run and the logs
+    are closed, so nothing is lost by skipping the interpreter's teardown."""
+    deadline = time.monotonic() + THREAD_GRACE_S  # a server or heartbeat thread ending on its own
+    for t in threading.enumerate():
+        if t is not threading.main_thread():
+            t.join(timeout=max(0.0, deadline - time.monotonic()))
+    left = [t.name for t in threading.enumerate() if t is not threading.main_thread() and t.is_alive()]
+    if not left:
+        return
+    print(f"{name}: exiting while thread(s) {', '.join(left)} still run", file=sys.stderr, flush=True)
+    logging.shutdown()
+    with contextlib.suppress(Exception):
+        sys.stdout.flush()
+        sys.stderr.flush()
+    os._exit(rc)
 
 
 def split_args(name: str, argv: Sequence[str], usage: Callable[[], str]) -> int | None:

@@ -682,7 +682,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         session.spin()
         return 0
 
-    return run_main("recorder", argv, body)
+    return run_main("recorder", argv, body, exit_if_threads_left=True)
 
 
 if __name__ == "__main__":

@@ -218,7 +218,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         print(f"replay: published {node.published} messages", flush=True)
         return 0
 
-    return run_main("replay", argv, body)
+    return run_main("replay", argv, body, exit_if_threads_left=True)
 
 
 if __name__ == "__main__":

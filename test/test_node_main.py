@@ -125,3 +125,27 @@ def test_nodes_run_with_one_thread_per_native_pool():
         limiter.restore_original_limits()
     src = inspect.getsource(kernels)
     assert "prange" not in src and "parallel=True" not in src
+
+
+def test_a_thread_left_running_ends_the_process_after_the_close_callbacks(isolated_ros_env, tmp_path):
+    """A daemon thread still in native work (numba compiling a model build)
+    must not run while the interpreter tears down: the process ends right
+    after the close callbacks, with the body's status."""
+    import subprocess
+    import sys
+
+    script = tmp_path / "left.py"
+    script.write_text(
+        "import atexit, sys, threading, time\n"
+        "from clic_vacc_nodes.node_main import run_main\n"
+        "atexit.register(lambda: print('interpreter teardown', flush=True))\n"
+        "def body(session):\n"
+        "    session.on_close(lambda: print('log closed', flush=True))\n"
+        "    threading.Thread(target=lambda: time.sleep(3600), name='linear-model-builder', daemon=True).start()\n"
+        "    return 7\n"
+        "sys.exit(run_main('t', ['t'], body, own_signals=True, exit_if_threads_left=True))\n")
+    done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120,
+                          env=isolated_ros_env)
+    assert done.returncode == 7, done.stderr
+    assert "log closed" in done.stdout and "interpreter teardown" not in done.stdout
+    assert "t: exiting while thread(s) linear-model-builder still run" in done.stderr
