@@ -42,6 +42,11 @@ from typing import NamedTuple
 
 import numpy as np
 from numba import njit
+# numba imports this module at the first kernel call, and its import registers two
+# typeof handlers; another thread typing arguments at that moment (the linear-model
+# builder beside the pulse loop) then iterates the registry as it changes
+# ("dictionary changed size during iteration"). Imported here, in the importing thread.
+import numba.experimental.function_type  # noqa: E402,F401
 
 from .constants import BPM, DRIFT, ELECTRON_REST_ENERGY, QUADRUPOLE, STRUCTURE
 
