@@ -695,6 +695,14 @@ def test_sigint_and_max_pulses_stop_cleanly(machine_run, tmp_path, repo_root):
 
 
 # ------------------------------------------------------- reliability (issue 8)
+def _wait_start_up_over(lis):
+    """Until the start condition's model is built: the start-up, whose late
+    slots are not counted (PulseSchedule's start-up rule), lasts that long;
+    minutes on a loaded box with a cold numba cache."""
+    lis.wait_for(lambda: [st for st, kv in _diag_statuses(lis, "linac_sim/model_builder")
+                          if int(kv["models_built"]) >= 1], FIRST_PULSE_TIMEOUT_S, "the start condition's model")
+
+
 def _diag_statuses(lis, name, level=None):
     return [(st, {v.key: v.value for v in st.values}) for a in lis.snapshot(cv.TOPIC_DIAGNOSTICS)
             for st in a.status if st.name == name and (level is None or st.level == level)]
@@ -1026,10 +1034,7 @@ def test_a_missed_rate_is_reported(tmp_path):
         lis, proc = run["listener"], run["proc"]
         lis.wait_for(lambda: [st for st, kv in _diag_statuses(lis, "linac_sim/pulse_loop")
                               if float(kv["pulse_rate_hz"]) > 0], 20, "the machine pulsing")
-        # the start-up (slots not counted) lasts until the start condition's model is built:
-        # minutes on a loaded box with a cold numba cache; the stall must come after it
-        lis.wait_for(lambda: [st for st, kv in _diag_statuses(lis, "linac_sim/model_builder")
-                              if int(kv["models_built"]) >= 1], FIRST_PULSE_TIMEOUT_S, "the start condition's model")
+        _wait_start_up_over(lis)  # the stall must come after it
         # the first pulses may miss a slot or two (warm-up): count from here
         before = int(_diag_statuses(lis, "linac_sim/machine")[-1][1]["missed_pulses"])
         n_warned = len(_diag_statuses(lis, "linac_sim/pulse_loop", DiagnosticStatus.WARN))
@@ -1076,6 +1081,7 @@ def test_flood_of_new_conditions_never_stalls_the_pulse_loop(tmp_path):
         pub = lis.publisher(cv.TOPIC_POPULATION, Float64, cv.COMMAND_QOS)
         lis.wait_subscribers(pub)
         lis.wait_for(lambda: _diag_statuses(lis, "linac_sim/machine"), 10, "the first status")
+        _wait_start_up_over(lis)  # the flood's slots must all count
         rss0 = _rss_kb(proc.pid)
         t0, t0_wall = time.monotonic(), time.time()
         populations = [nominal * (0.5 + 0.005 * i) for i in range(100)]
