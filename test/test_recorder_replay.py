@@ -386,22 +386,32 @@ def test_record_then_replay_end_to_end(tmp_path, isolated_ros_env, ros_context):
     listener.create_subscription(Float64MultiArray, BPM, heard[BPM].append, _qos("bpm"), raw=True)
     listener.create_subscription(DiagnosticArray, LAYOUT, heard[LAYOUT].append,
                                  _qos("layout", depth=100), raw=True)
-    rep = _start(["clic_vacc_nodes.replay", str(log), "--rate", "2", "--wait-subscribers", "120", "--linger", "30"],
+    # --loop: the replay sees its writers matched (--wait-subscribers), not whether our best-effort
+    # reader has matched them on its side yet (discovery is two-sided); under load it may not have
+    # by the first messages, which are then lost to it. A later pass arrives whole.
+    rep = _start(["clic_vacc_nodes.replay", str(log), "--rate", "2", "--wait-subscribers", "120", "--loop"],
                  isolated_ros_env, tmp_path)
     try:
-        _spin_until(executor, lambda: len(heard[BPM]) >= n_bpm
+        _spin_until(executor, lambda: _has_run(heard[BPM], recorded[BPM])
                     and len(heard[LAYOUT]) >= n_layout_early + n_layout_late,
-                    120, "replayed messages")  # a process start: tens of s on a loaded box
-        out = _finish(rep)
+                    240, "a whole replayed pass")  # a process start: tens of s on a loaded box
+        out = _finish(rep, signal.SIGINT)
     finally:
         if rep.poll() is None:
             _finish(rep, signal.SIGINT)
         executor.shutdown()
         listener.destroy_node()
     assert rep.returncode == 0, out
-    assert f"published {n_bpm + n_layout_early + n_layout_late} messages" in out
-    assert heard[BPM] == recorded[BPM]
-    assert heard[LAYOUT] == recorded[LAYOUT]
+    # every BPM message heard is one of the log's, each pass in the log's order
+    assert all(m in recorded[BPM] for m in heard[BPM])
+    # reliable and transient_local: the first pass whole (the history), in order
+    assert heard[LAYOUT][:n_layout_early + n_layout_late] == recorded[LAYOUT]
+
+
+def _has_run(heard: list, recorded: list) -> bool:
+    """Whether `recorded` occurs in `heard` as one unbroken run (a whole pass, in order)."""
+    n = len(recorded)
+    return any(heard[i:i + n] == recorded for i in range(len(heard) - n + 1))
 
 
 @pytest.mark.timeout(600)  # two processes started one after the other (66 s at a load of 18)
