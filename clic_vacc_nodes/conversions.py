@@ -15,7 +15,8 @@ from typing import Sequence
 
 import numpy as np
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_policy_name_from_kind
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray, MultiArrayDimension, String
 
@@ -174,6 +175,35 @@ STREAM_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=STREAM_PUB_DEPTH,
 STREAM_SUB_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=STREAM_SUB_DEPTH,
                             reliability=ReliabilityPolicy.BEST_EFFORT,
                             durability=DurabilityPolicy.VOLATILE)
+
+
+# rclpy gives every publisher and subscription two QoS-event handlers by default
+# (incompatible QoS, incompatible type). Each is a waitable that the
+# SingleThreadedExecutor enters, counts and adds to a new wait set in Python on
+# every wait, i.e. for every message: with dw_corrector's 21 publishers and
+# subscriptions a wait took 0.36 ms, 0.12 ms without them (issue 16,
+# bench/dw_ros.py). The nodes' publishers on the pulse path take none (the
+# subscriber at the other end reports an incompatible offer); their
+# subscriptions keep the one warning that matters: an incompatible publisher's
+# messages will not arrive.
+
+
+def publisher_events() -> PublisherEventCallbacks:
+    """Event callbacks for a publisher: none (no QoS-event waitables)."""
+    return PublisherEventCallbacks(use_default_callbacks=False)
+
+
+def subscription_events(node, topic: str) -> SubscriptionEventCallbacks:
+    """Event callbacks for a subscription of `node` on `topic`: only the
+    incompatible-QoS warning (rclpy's default text), one waitable."""
+    logger = node.get_logger()
+
+    def incompatible_qos(event):
+        logger.warning(f"New publisher discovered on topic '{topic}', offering incompatible QoS. No messages will "
+                       f"be received from it. Last incompatible policy: "
+                       f"{qos_policy_name_from_kind(event.last_policy_kind)}")
+    return SubscriptionEventCallbacks(incompatible_qos=incompatible_qos, use_default_callbacks=False)
+
 
 # -------------------------------------------------------------- machine time
 # At rate_hz 0 (free running) the machine clock still advances by the

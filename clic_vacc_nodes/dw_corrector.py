@@ -206,9 +206,12 @@ class DwCorrector:
 
     def __init__(self, node: Node, settings, opts: dict):
         self.node, self.settings, self.opts = node, settings, opts
-        self.pub_progress = node.create_publisher(String, cv.node_topic(cv.TOPIC_PROGRESS), cv.PROGRESS_QOS)
-        self.pub_summary = node.create_publisher(String, cv.node_topic(cv.TOPIC_SUMMARY), cv.LATCHED_QOS)
-        self.pub_diag = node.create_publisher(DiagnosticArray, cv.TOPIC_DIAGNOSTICS, cv.DIAGNOSTICS_QOS)
+        self.pub_progress = node.create_publisher(String, cv.node_topic(cv.TOPIC_PROGRESS), cv.PROGRESS_QOS,
+                                                  event_callbacks=cv.publisher_events())
+        self.pub_summary = node.create_publisher(String, cv.node_topic(cv.TOPIC_SUMMARY), cv.LATCHED_QOS,
+                                                 event_callbacks=cv.publisher_events())
+        self.pub_diag = node.create_publisher(DiagnosticArray, cv.TOPIC_DIAGNOSTICS, cv.DIAGNOSTICS_QOS,
+                                              event_callbacks=cv.publisher_events())
         self.iface = None
         self.t0 = time.monotonic()
         self.windows: list[dict] = []  # from the progress events (a stopped run has no result)

@@ -293,7 +293,7 @@ class LinacSim(Node):
 
         # publishers
         def pub(msg_type, topic, qos):
-            return self.create_publisher(msg_type, cv.node_topic(topic), qos)
+            return self.create_publisher(msg_type, cv.node_topic(topic), qos, event_callbacks=cv.publisher_events())
 
         self.pub_config = pub(String, cv.TOPIC_MACHINE_CONFIG, cv.LATCHED_QOS)
         self.pub_layout = pub(String, cv.TOPIC_LAYOUT, cv.LATCHED_QOS)
@@ -316,14 +316,15 @@ class LinacSim(Node):
             resolved = self.topics[topic]
             self.create_subscription(msg_type, cv.node_topic(topic),
                                      lambda m: self._on_request(resolved, *to_request(m), cv.request_digest(m)),
-                                     cv.COMMAND_QOS)
+                                     cv.COMMAND_QOS, event_callbacks=cv.subscription_events(self, resolved))
 
         for r in REQUESTS.values():  # the request table: kind, topic, message kind
             msg_type, decode = cv.REQUEST_MESSAGES[r.message]
             sub(msg_type, r.topic, lambda m, kind=r.kind, decode=decode: (kind, decode(m)))
 
         self._status_sub = self.create_subscription(DiagnosticArray, cv.TOPIC_DIAGNOSTICS, self._on_status,
-                                                    cv.DIAGNOSTICS_QOS)
+                                                    cv.DIAGNOSTICS_QOS,
+                                                    event_callbacks=cv.subscription_events(self, cv.TOPIC_DIAGNOSTICS))
 
         self._publish_description()
         self._publish_readback()

@@ -35,14 +35,16 @@ class MachineFeed:
         self.last_msg_t = time.monotonic()
         self.topics = {k: node.resolve_topic_name(cv.node_topic(k)) for k in (
             cv.TOPIC_LAYOUT, cv.TOPIC_MACHINE_CONFIG, cv.TOPIC_READBACK, cv.TOPIC_BPM_X, cv.TOPIC_BPM_Y)}
-        node.create_subscription(String, cv.node_topic(cv.TOPIC_LAYOUT), self._on_layout, cv.LATCHED_QOS)
-        node.create_subscription(String, cv.node_topic(cv.TOPIC_MACHINE_CONFIG), self._on_config, cv.LATCHED_QOS)
-        node.create_subscription(Float64MultiArray, cv.node_topic(cv.TOPIC_READBACK), self._on_readback,
-                                 cv.LATCHED_QOS)
-        node.create_subscription(Float64MultiArray, cv.node_topic(cv.TOPIC_BPM_X), lambda m: self._on_bpm(m, "x"),
-                                 cv.STREAM_SUB_QOS)
-        node.create_subscription(Float64MultiArray, cv.node_topic(cv.TOPIC_BPM_Y), lambda m: self._on_bpm(m, "y"),
-                                 cv.STREAM_SUB_QOS)
+
+        def sub(msg_type, key, callback, qos):
+            node.create_subscription(msg_type, cv.node_topic(key), callback, qos,
+                                     event_callbacks=cv.subscription_events(node, self.topics[key]))
+
+        sub(String, cv.TOPIC_LAYOUT, self._on_layout, cv.LATCHED_QOS)
+        sub(String, cv.TOPIC_MACHINE_CONFIG, self._on_config, cv.LATCHED_QOS)
+        sub(Float64MultiArray, cv.TOPIC_READBACK, self._on_readback, cv.LATCHED_QOS)
+        sub(Float64MultiArray, cv.TOPIC_BPM_X, lambda m: self._on_bpm(m, "x"), cv.STREAM_SUB_QOS)
+        sub(Float64MultiArray, cv.TOPIC_BPM_Y, lambda m: self._on_bpm(m, "y"), cv.STREAM_SUB_QOS)
 
     # ---------------------------------------------------------- callbacks
     def _on_layout(self, msg: String):

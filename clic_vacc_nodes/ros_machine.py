@@ -130,7 +130,7 @@ class RosMachine(MachineInterface):
         self._beam = {"pulses_delivered": 0, "pulses_test_pattern": 0}  # what acquire_by_state took
         self._pending = None  # confirmation of a request a stop interrupted (finish_pending)
         self.pub_diag = node.create_publisher(DiagnosticArray, cv.node_topic(cv.TOPIC_DIAGNOSTICS),
-                                              cv.DIAGNOSTICS_QOS)
+                                              cv.DIAGNOSTICS_QOS, event_callbacks=cv.publisher_events())
         self.feed = MachineFeed(node, self._cond)
         self.matcher = self.feed.matcher
         self.requests = RequestLedger(node, self._cond, self.matcher.report, node.get_logger().warning,

@@ -95,9 +95,11 @@ class RequestLedger:
         self.report_foreign, self.warn, self.diag = report_foreign, warn, diag
         self.topic = {k: node.resolve_topic_name(cv.node_topic(k)) for k in SETTINGS}
         self.key = {v: k for k, v in self.topic.items()}
-        self.pub = {k: node.create_publisher(_TYPES[k], cv.node_topic(k), cv.COMMAND_QOS) for k in SETTINGS}
+        self.pub = {k: node.create_publisher(_TYPES[k], cv.node_topic(k), cv.COMMAND_QOS,
+                                             event_callbacks=cv.publisher_events()) for k in SETTINGS}
         self.ack_topic = node.resolve_topic_name(cv.node_topic(cv.TOPIC_REQUEST_ACK))
-        node.create_subscription(String, cv.node_topic(cv.TOPIC_REQUEST_ACK), self.on_ack, cv.ACK_QOS)
+        node.create_subscription(String, cv.node_topic(cv.TOPIC_REQUEST_ACK), self.on_ack, cv.ACK_QOS,
+                                 event_callbacks=cv.subscription_events(node, self.ack_topic))
         self.connected = False
         self.connect_pulse = 0
         self._unanswered: dict[str, deque[SentRequest]] = {t: deque(maxlen=MAX_UNANSWERED) for t in self.key}
