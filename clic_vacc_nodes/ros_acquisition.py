@@ -22,6 +22,7 @@ from clic_vacc_nodes import conversions as cv
 __all__ = ["MAX_BUFFERED_PULSES", "MachineFeed"]
 
 MAX_BUFFERED_PULSES = 512  # per plane; older unused pulses are dropped
+_OTHER_PLANE = {"x": "y", "y": "x"}
 
 
 class MachineFeed:
@@ -67,10 +68,16 @@ class MachineFeed:
 
     def _on_bpm(self, msg: Float64MultiArray, plane: str):
         f = cv.decode_bpm(msg)
+        m = self.matcher
         with self._cond:
-            self.matcher.add_frame(plane, f)
+            m.add_frame(plane, f)
             self.last_msg_t = time.monotonic()
-            self._cond.notify_all()
+            # A pulse is read as a pair of planes: a wait woken by the first plane alone
+            # finds nothing to take and only delays the second one (a thread switch per
+            # pulse); it is woken once both are here, or by a foreign change (and a lost
+            # plane is found by its 0.1 s poll).
+            if m.foreign is not None or f.pulse_id in m.frames[_OTHER_PLANE[plane]]:
+                self._cond.notify_all()
 
     # ------------------------------------------------------------ queries (under the lock)
     def complete(self) -> bool:
