@@ -572,12 +572,17 @@ class LinacSim(Node):
         if p.pulse_id != prep.pulse_id:
             raise RuntimeError(f"pulse id mismatch: machine {p.pulse_id}, control {prep.pulse_id}")
         pid = prep.pulse_id
-        self.pub_clock.publish(cv.clock_message(self.machine_time.ns(pid)))  # before the pulse's messages
+        # /clock and the truth only when someone subscribes (a correction does neither): a
+        # message nobody is matched to reaches nobody, and building and publishing it
+        # cost the pulse loop about 0.1 ms (issue 16)
+        if self.pub_clock.get_subscription_count():
+            self.pub_clock.publish(cv.clock_message(self.machine_time.ns(pid)))  # before the pulse's messages
         stamp = self.get_clock().now().seconds_nanoseconds()
         self.pub_bpm_x.publish(cv.bpm_message(pid, stamp[0], stamp[1], st, p.bpm_x))
         self.pub_bpm_y.publish(cv.bpm_message(pid, stamp[0], stamp[1], st, p.bpm_y))
-        self.pub_truth.publish(cv.float_multi_array([pid, p.truth.emittance_x, p.truth.emittance_y],
-                                                    "pulse_id+eps_x+eps_y"))
+        if self.pub_truth.get_subscription_count():
+            self.pub_truth.publish(cv.float_multi_array([pid, p.truth.emittance_x, p.truth.emittance_y],
+                                                        "pulse_id+eps_x+eps_y"))
         if profile:
             n = self.n_bpms
             self.pub_profile.publish(cv.float_multi_array(
