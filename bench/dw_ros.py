@@ -15,6 +15,11 @@ beam time the same correction takes on the real machine at CLIC's 50 Hz
 (pulses used / 50 s).
 
     python bench/dw_ros.py [--machine A] [--seed 1] [--latency 0] [--pulses 1] [--rate 250] [--pulse-on-request 1]
+                           [--floor 1]
+
+With --floor 1 (default) it also times the offline run with every pulse read
+at every BPM, as linac_sim's pulses are (offline DW reads each pulse only up
+to the BPM the correction needs): the physics alone of the ROS run.
 
 Last lines: ``dw_offline_s:``, ``dw_ros_s:`` and ``dw_ros_ratio: <ROS / offline>``.
 """
@@ -75,6 +80,26 @@ def offline(args):
     dt = time.perf_counter() - t0
     offline.cpu_s = time.process_time() - c0
     return dt, res, e0, unc, m.pulse().truth.emittance_y
+
+
+def offline_full_length(args) -> float:
+    """Seconds of the same offline correction with every pulse read at every
+    BPM, as linac_sim pulses (the correction's `upto_bpm` ignored): the
+    physics floor of the ROS run, without any message."""
+    from clic_vacc.correction.loop import run_correction
+    from clic_vacc.correction.settings import CorrectionSettings
+    from clic_vacc.control.in_process import InProcessMachine
+    from clic_vacc.engine.machine import Machine
+
+    class FullLength(InProcessMachine):
+        def acquire(self, n_pulses, upto_bpm=None):
+            return super().acquire(n_pulses, None)
+
+    m = Machine(args.machine, seed=args.seed)
+    m.pulse()
+    t0 = time.perf_counter()
+    run_correction(FullLength(m, latency=args.latency), CorrectionSettings(pulses=args.pulses))
+    return time.perf_counter() - t0
 
 
 def truth_for(args, kx, ky) -> float:
@@ -195,6 +220,9 @@ def main() -> int:
     ap.add_argument("--pulse-on-request", type=int, choices=(0, 1), default=1,
                     help="linac_sim's pulse_on_request (default 1: a request is served at once, not at the next "
                          "slot; 0: every pulse on the rate_hz grid)")
+    ap.add_argument("--floor", type=int, choices=(0, 1), default=1,
+                    help="also time the offline run with full-length pulses (every BPM, as linac_sim pulses): "
+                         "the ROS run's physics floor (default 1)")
     ap.add_argument("--timeout", type=float, default=3600.0, help="give up on the ROS run after this [s]")
     ap.add_argument("--out", default=str(REPO / "out" / "bench" / "dw_ros"))
     args = ap.parse_args()
@@ -205,6 +233,10 @@ def main() -> int:
     t_off, res, e0, unc, off_ey = offline(args)
     print(f"machine {args.machine} seed {args.seed}: gamma eps_y {e0:.3g} initial, {unc:.3g} uncorrected [m rad]")
     print(f"offline DW: {t_off:.1f} s, {res.pulses_used} pulses, final gamma eps_y {off_ey:.3g} m rad")
+    if args.floor:
+        t_full = offline_full_length(args)
+        print(f"offline DW with full-length pulses (every BPM read, as linac_sim pulses; the ROS run's physics "
+              f"floor): {t_full:.1f} s, {t_full / t_off:.2f}x offline")
     summary, wall, cpu = ros(args, workdir)
     ros_ey = truth_for(args, np.array(summary["kicks_x"]), np.array(summary["kicks_y"]))
     t_ros = float(summary["elapsed_s"])
@@ -220,6 +252,9 @@ def main() -> int:
           f"else runs on the 2 cores, load average {os.getloadavg()[0]:.1f}")
     print(f"beam time on the real machine at 50 Hz: offline {res.pulses_used / 50:.1f} s, "
           f"ROS {summary['pulses_used'] / 50:.1f} s (pulses used / 50)")
+    if args.floor:
+        print(f"ROS over its physics floor: {t_ros / t_full:.2f}x (ROS minus floor: "
+              f"{1e3 * (t_ros - t_full) / used:.2f} ms per pulse used)")
     print(f"dw_offline_s: {t_off:.2f}")
     print(f"dw_ros_s: {t_ros:.2f}")
     print(f"dw_ros_ratio: {t_ros / t_off:.2f}")
