@@ -9,7 +9,8 @@ contract is msg_docs/topics.md. In short:
 * pulses at ``rate_hz`` (0 = as fast as tracking allows) and publishes every
   pulse's BPM readings (/clic/bpm/x, /clic/bpm/y), each tagged with the pulse
   id, stamp and the machine state it was taken under, plus the simulation
-  truth (/clic/truth/..., never for a correction);
+  truth (/clic/truth/..., never for a correction; like /clock, only while
+  someone subscribes);
 * accepts corrector setpoints (full arrays or named partial updates), bunch
   population, energy offset and quadrupole chain scaling; every request is
   validated when it arrives, queued with the pulse id it becomes effective at
