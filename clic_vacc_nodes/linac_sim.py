@@ -9,7 +9,8 @@ contract is msg_docs/topics.md. In short:
 * pulses at ``rate_hz`` (0 = as fast as tracking allows) and publishes every
   pulse's BPM readings (/clic/bpm/x, /clic/bpm/y), each tagged with the pulse
   id, stamp and the machine state it was taken under, plus the simulation
-  truth (/clic/truth/..., never for a correction);
+  truth (/clic/truth/..., never for a correction; like /clock, only while
+  someone subscribes);
 * accepts corrector setpoints (full arrays or named partial updates), bunch
   population, energy offset and quadrupole chain scaling; every request is
   validated when it arrives, queued with the pulse id it becomes effective at
@@ -293,7 +294,7 @@ class LinacSim(Node):
 
         # publishers
         def pub(msg_type, topic, qos):
-            return self.create_publisher(msg_type, cv.node_topic(topic), qos)
+            return self.create_publisher(msg_type, cv.node_topic(topic), qos, event_callbacks=cv.publisher_events())
 
         self.pub_config = pub(String, cv.TOPIC_MACHINE_CONFIG, cv.LATCHED_QOS)
         self.pub_layout = pub(String, cv.TOPIC_LAYOUT, cv.LATCHED_QOS)
@@ -316,14 +317,15 @@ class LinacSim(Node):
             resolved = self.topics[topic]
             self.create_subscription(msg_type, cv.node_topic(topic),
                                      lambda m: self._on_request(resolved, *to_request(m), cv.request_digest(m)),
-                                     cv.COMMAND_QOS)
+                                     cv.COMMAND_QOS, event_callbacks=cv.subscription_events(self, resolved))
 
         for r in REQUESTS.values():  # the request table: kind, topic, message kind
             msg_type, decode = cv.REQUEST_MESSAGES[r.message]
             sub(msg_type, r.topic, lambda m, kind=r.kind, decode=decode: (kind, decode(m)))
 
         self._status_sub = self.create_subscription(DiagnosticArray, cv.TOPIC_DIAGNOSTICS, self._on_status,
-                                                    cv.DIAGNOSTICS_QOS)
+                                                    cv.DIAGNOSTICS_QOS,
+                                                    event_callbacks=cv.subscription_events(self, cv.TOPIC_DIAGNOSTICS))
 
         self._publish_description()
         self._publish_readback()
@@ -571,12 +573,17 @@ class LinacSim(Node):
         if p.pulse_id != prep.pulse_id:
             raise RuntimeError(f"pulse id mismatch: machine {p.pulse_id}, control {prep.pulse_id}")
         pid = prep.pulse_id
-        self.pub_clock.publish(cv.clock_message(self.machine_time.ns(pid)))  # before the pulse's messages
+        # /clock and the truth only when someone subscribes (a correction does neither): a
+        # message nobody is matched to reaches nobody, and building and publishing it
+        # cost the pulse loop about 0.1 ms (issue 16)
+        if self.pub_clock.get_subscription_count():
+            self.pub_clock.publish(cv.clock_message(self.machine_time.ns(pid)))  # before the pulse's messages
         stamp = self.get_clock().now().seconds_nanoseconds()
         self.pub_bpm_x.publish(cv.bpm_message(pid, stamp[0], stamp[1], st, p.bpm_x))
         self.pub_bpm_y.publish(cv.bpm_message(pid, stamp[0], stamp[1], st, p.bpm_y))
-        self.pub_truth.publish(cv.float_multi_array([pid, p.truth.emittance_x, p.truth.emittance_y],
-                                                    "pulse_id+eps_x+eps_y"))
+        if self.pub_truth.get_subscription_count():
+            self.pub_truth.publish(cv.float_multi_array([pid, p.truth.emittance_x, p.truth.emittance_y],
+                                                        "pulse_id+eps_x+eps_y"))
         if profile:
             n = self.n_bpms
             self.pub_profile.publish(cv.float_multi_array(

@@ -22,6 +22,7 @@ from clic_vacc_nodes import conversions as cv
 __all__ = ["MAX_BUFFERED_PULSES", "MachineFeed"]
 
 MAX_BUFFERED_PULSES = 512  # per plane; older unused pulses are dropped
+_OTHER_PLANE = {"x": "y", "y": "x"}
 
 
 class MachineFeed:
@@ -35,14 +36,16 @@ class MachineFeed:
         self.last_msg_t = time.monotonic()
         self.topics = {k: node.resolve_topic_name(cv.node_topic(k)) for k in (
             cv.TOPIC_LAYOUT, cv.TOPIC_MACHINE_CONFIG, cv.TOPIC_READBACK, cv.TOPIC_BPM_X, cv.TOPIC_BPM_Y)}
-        node.create_subscription(String, cv.node_topic(cv.TOPIC_LAYOUT), self._on_layout, cv.LATCHED_QOS)
-        node.create_subscription(String, cv.node_topic(cv.TOPIC_MACHINE_CONFIG), self._on_config, cv.LATCHED_QOS)
-        node.create_subscription(Float64MultiArray, cv.node_topic(cv.TOPIC_READBACK), self._on_readback,
-                                 cv.LATCHED_QOS)
-        node.create_subscription(Float64MultiArray, cv.node_topic(cv.TOPIC_BPM_X), lambda m: self._on_bpm(m, "x"),
-                                 cv.STREAM_SUB_QOS)
-        node.create_subscription(Float64MultiArray, cv.node_topic(cv.TOPIC_BPM_Y), lambda m: self._on_bpm(m, "y"),
-                                 cv.STREAM_SUB_QOS)
+
+        def sub(msg_type, key, callback, qos):
+            node.create_subscription(msg_type, cv.node_topic(key), callback, qos,
+                                     event_callbacks=cv.subscription_events(node, self.topics[key]))
+
+        sub(String, cv.TOPIC_LAYOUT, self._on_layout, cv.LATCHED_QOS)
+        sub(String, cv.TOPIC_MACHINE_CONFIG, self._on_config, cv.LATCHED_QOS)
+        sub(Float64MultiArray, cv.TOPIC_READBACK, self._on_readback, cv.LATCHED_QOS)
+        sub(Float64MultiArray, cv.TOPIC_BPM_X, lambda m: self._on_bpm(m, "x"), cv.STREAM_SUB_QOS)
+        sub(Float64MultiArray, cv.TOPIC_BPM_Y, lambda m: self._on_bpm(m, "y"), cv.STREAM_SUB_QOS)
 
     # ---------------------------------------------------------- callbacks
     def _on_layout(self, msg: String):
@@ -65,10 +68,16 @@ class MachineFeed:
 
     def _on_bpm(self, msg: Float64MultiArray, plane: str):
         f = cv.decode_bpm(msg)
+        m = self.matcher
         with self._cond:
-            self.matcher.add_frame(plane, f)
+            m.add_frame(plane, f)
             self.last_msg_t = time.monotonic()
-            self._cond.notify_all()
+            # A pulse is read as a pair of planes: a wait woken by the first plane alone
+            # finds nothing to take and only delays the second one (a thread switch per
+            # pulse); it is woken once both are here, or by a foreign change (and a lost
+            # plane is found by its 0.1 s poll).
+            if m.foreign is not None or f.pulse_id in m.frames[_OTHER_PLANE[plane]]:
+                self._cond.notify_all()
 
     # ------------------------------------------------------------ queries (under the lock)
     def complete(self) -> bool:
