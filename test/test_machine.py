@@ -215,3 +215,30 @@ def test_resumed_tracking_equals_a_full_track_to_the_bit(short_cfg):
         np.testing.assert_array_equal([p.truth.emittance_x, p.truth.emittance_y],
                                       [ref.truth.emittance_x, ref.truth.emittance_y])
     assert m.conditions.resume(m.condition).states[0] is not None  # the short line has checkpoints
+
+
+def test_resumed_partial_tracking_equals_a_partial_track_to_the_bit(short_cfg):
+    """A tracked pulse read to a BPM (upto_bpm, as a correction window reads)
+    resumes from the checkpoints of the last track under its condition, full
+    or partial, and leaves its own as far as it reached: the same bits as a
+    partial track from the start (force_tracking), for reads shorter and
+    longer than the last one and kick changes up- and downstream of them."""
+    m = Machine(short_cfg.replace(bpm_resolution=0.0), seed=3)
+    n, nb = m.n_correctors, m.n_bpms
+    ky = np.full(n, 9e-5)  # loses beam: every pulse tracked
+    rng = np.random.default_rng(1)
+    cases = [(n // 2, nb - 1), (n // 2 + 2, nb // 2), (0, nb // 3), (n - 5, nb - 10), (n // 3, nb - 1),
+             (n // 3 + 1, 47), (n // 4, 48), (n - 3, nb // 2)]
+    for q, upto in cases:
+        ky[q:q + 3] = rng.uniform(-9e-5, 9e-5, ky[q:q + 3].size)
+        m.set_corrector_kicks(y=ky)
+        p = m.pulse(upto_bpm=upto)
+        ref = m.pulse(force_tracking=True, upto_bpm=upto)
+        assert p.tracked
+        for a, b in [(p.bpm_y, ref.bpm_y), (p.bpm_x, ref.bpm_x), (p.truth.transmission, ref.truth.transmission)]:
+            np.testing.assert_array_equal(a, b)
+        assert np.isnan(p.bpm_y[upto + 1:]).all() and not np.isnan(p.bpm_y[:upto + 1]).all()
+    states = m.conditions.resume(m.condition).states
+    assert states[0] is not None and states[-1] is None  # the last read (nb // 2) passed only the first
+    full = m.pulse()  # a full track resumed from a partial one's checkpoints
+    np.testing.assert_array_equal(full.bpm_y, m.pulse(force_tracking=True).bpm_y)

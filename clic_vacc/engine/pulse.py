@@ -105,12 +105,12 @@ def noise_free_pulse(tracker: Tracker, cache: ConditionCache, mis: Misalignment,
             lon, e0 = beam.longitudinal(tracker, c)
             out, fin, _ = tracker.track(lon, e0, kx, ky, mis, want_profile=profile, upto_bpm=upto_bpm,
                                         initial=offset)
-        elif profile or force_tracking or upto_bpm is not None or offset is not None:
+        elif profile or force_tracking or offset is not None:
             out, fin, _ = track(tracker, cache, mis, c, kx, ky, want_profile=profile,
                                 upto_bpm=upto_bpm, track_sigma=profile, initial=offset)
-        else:  # from the last checkpoint upstream of the first changed kick (tracking.py)
+        else:  # to the end or to upto_bpm, from the last checkpoint upstream of the first changed kick (tracking.py)
             lon, e0 = cache.longitudinal(c)
-            out, fin, resume = tracker.track_resumed(lon, e0, kx, ky, mis, cache.take_resume(c))
+            out, fin, resume = tracker.track_resumed(lon, e0, kx, ky, mis, cache.take_resume(c), upto_bpm)
             cache.keep_resume(c, resume)
         if not own_lon and np.all(fin.weight > 0.0):  # lost nothing: a reference for later linear pulses
             # an offset bunch's reach, widened by its offset's excursion, bounds any offset's

@@ -136,26 +136,33 @@ class Tracker:
         return out, beam, snap
 
     def track_resumed(self, lon: kernels.Longitudinal, e0: np.ndarray, kicks_x, kicks_y, mis: Misalignment,
-                      prev: "Resume | None" = None) -> tuple[kernels.BpmOut, kernels.BeamState, Resume]:
-        """A full-line track (no profile, no beam matrices, the iris aperture)
-        that starts from the last checkpoint of `prev` (a track under the
-        same condition) before the first corrector whose kick changed: the
-        bunch up to there is the same, to the bit, as the kernel does the same
-        operations on the same numbers. -> (BpmOut, final BeamState, Resume
-        for the next one). A correction changes a window of correctors at a
-        time, so most of the line upstream of it is not tracked again."""
+                      prev: "Resume | None" = None, upto_bpm: int | None = None
+                      ) -> tuple[kernels.BpmOut, kernels.BeamState, Resume]:
+        """A track (no profile, no beam matrices, the iris aperture) to the
+        line end, or to BPM `upto_bpm` (a partial track: BPM outputs after it
+        are not written), that starts from the last checkpoint of `prev` (a
+        track under the same condition) before the first corrector whose kick
+        changed: the bunch up to there is the same, to the bit, as the kernel
+        does the same operations on the same numbers. -> (BpmOut, final
+        BeamState (at the stop of a partial track), Resume for the next one,
+        its checkpoints as far as this track reached). A correction changes a
+        window of correctors at a time, so most of the line upstream of it is
+        not tracked again."""
         lat = self.lattice
         cl = lat.compiled(self.cfg.wake_kicks)
         kx = np.array(kicks_x, dtype=float)
         ky = np.array(kicks_y, dtype=float)
         marks = np.arange(CHECKPOINT_BPMS - 1, lat.n_bpms - 1, CHECKPOINT_BPMS)
         stops = cl.bpm_action[marks] + 1  # the first action after each checkpoint BPM
+        end = cl.arrays.action_type.size if upto_bpm is None else int(cl.bpm_action[upto_bpm]) + 1
+        reached = int(np.searchsorted(stops, end, side="right"))  # checkpoints this track passes
         first = 0  # checkpoints before this one are taken from prev
         beam, start = None, 0
         if prev is not None and prev.lon is lon:
             changed = np.flatnonzero((kx != prev.kicks_x) | (ky != prev.kicks_y))
             a0 = cl.quad_action[changed[0]] if changed.size else cl.arrays.action_type.size
-            first = int(np.searchsorted(stops, a0, side="right"))  # checkpoints entirely upstream of a0
+            # checkpoints entirely upstream of a0 (and not beyond this track's stop)
+            first = min(int(np.searchsorted(stops, a0, side="right")), reached)
             while first > 0 and prev.states[first - 1] is None:
                 first -= 1
             if first > 0:
@@ -168,10 +175,11 @@ class Tracker:
         kicks = kernels.Kicks(kx * lat.quad_energy, ky * lat.quad_energy)
         opt = kernels.TrackOptions(start, self.cfg.iris_radius, False, False, False)
         snap = np.zeros((1, 1))
-        for i in range(first, marks.size):
+        for i in range(first, reached):
             stop = int(stops[i])
             kernels.track(cl.upto(stop), mis, lon, kicks, beam, out, opt._replace(start=start), snap)
             states[i] = _copy_state(beam)
             start = stop
-        kernels.track(cl.arrays, mis, lon, kicks, beam, out, opt._replace(start=start), snap)
+        arrays = cl.arrays if upto_bpm is None else cl.upto(end)
+        kernels.track(arrays, mis, lon, kicks, beam, out, opt._replace(start=start), snap)
         return out, beam, Resume(lon, kx, ky, out, states)
