@@ -188,6 +188,27 @@ class Machine(MachineSettings):
                             want_profile=True)
         return out, fin
 
+    def final_truth_emittance(self, resume=None) -> tuple[float, float, object]:
+        """(gamma eps_x, gamma eps_y [m rad], resume) at the line end for the
+        applied settings, noise-free: the same bits as track_truth's final
+        bunch, from a track that starts at the last checkpoint of `resume`
+        (this method's previous return, a tracking.Resume) upstream of the
+        first changed kick; the beam matrices are the condition's
+        (ConditionCache.final_sigma: they depend on nothing else). Leaves
+        the pulses' own checkpoints alone. With ground motion: a full track."""
+        kx, ky = self.errors.applied_kicks(self._kx, self._ky)
+        c = self.condition
+        if self.ground is not None:
+            _, fin = self.track_truth()
+            sigx, sigy, resume = fin.sigx, fin.sigy, None
+        else:
+            lon, e0 = self.conditions.longitudinal(c)
+            _, fin, resume = self.tracker.track_resumed(lon, e0, kx, ky, self.misalignment, resume)
+            sigx, sigy = self.conditions.final_sigma(c)
+        ex = kernels.projected_emittance(fin.weight, fin.energy, fin.x, fin.xp, sigx)
+        ey = kernels.projected_emittance(fin.weight, fin.energy, fin.y, fin.yp, sigy)
+        return ex, ey, resume
+
     def emittance_profile(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(s at BPMs [m], gamma eps_x, gamma eps_y [m rad]) for the applied settings."""
         out, _ = self.track_truth()

@@ -174,11 +174,13 @@ def run_task(task: Task | dict) -> dict:
     settings = settings_for(task)
     error = None
     if settings is not None:
+        truth_resume = [None]  # the truth track after a window starts where that window's kicks begin
+
         def progress(ev):
-            _, fin = machine.track_truth()  # noise-free truth; does not touch the BPM noise stream
+            # noise-free truth; does not touch the BPM noise stream
+            _, ey, truth_resume[0] = machine.final_truth_emittance(truth_resume[0])
             history.append(dict(window=ev.window, s=float(machine.lattice.quad_s[ev.first_corrector]),
-                                pulses=ev.pulses_used, method=ev.method,
-                                emittance_y=_final_emittance(machine, fin)))
+                                pulses=ev.pulses_used, method=ev.method, emittance_y=_nan_to_none(ey)))
         try:
             run_correction(iface, settings, progress=progress)
         except Exception as exc:  # a diverging run is a result, not a crash of the study
@@ -195,11 +197,6 @@ def run_task(task: Task | dict) -> dict:
                pulses=iface.pulses_used(), windows=len(history), history=history,
                wall_s=time.perf_counter() - t0, error=error)
     return out
-
-
-def _final_emittance(machine, fin):
-    from ..engine import kernels
-    return _nan_to_none(kernels.projected_emittance(fin.weight, fin.energy, fin.y, fin.yp, fin.sigy))
 
 
 def _nan_to_none(v):
