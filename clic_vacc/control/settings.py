@@ -82,15 +82,14 @@ def check_kicks(limits: Limits, plane: str, values, current: np.ndarray | None =
             raise SettingError(f"{what}: a partial update needs the current {n} values")
         target = np.array(current, dtype=float)
         target[idx] = v
+    if np.abs(target).max(initial=0.0) <= limits.corrector_limit:  # one pass (NaN fails it): the usual case
+        return target
     bad = np.flatnonzero(~np.isfinite(target))
     if bad.size:
         raise SettingError(f"{what}: NaN or inf at index {int(bad[0])}")
-    over = np.flatnonzero(np.abs(target) > limits.corrector_limit)
-    if over.size:
-        i = int(over[0])
-        raise SettingError(f"{what}: {_fmt(target[i])} rad at index {i} beyond the limit of "
-                           f"{_fmt(limits.corrector_limit)} rad")
-    return target
+    i = int(np.flatnonzero(np.abs(target) > limits.corrector_limit)[0])
+    raise SettingError(f"{what}: {_fmt(target[i])} rad at index {i} beyond the limit of "
+                       f"{_fmt(limits.corrector_limit)} rad")
 
 
 def check_population(limits: Limits, population) -> float:
