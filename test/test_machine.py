@@ -242,3 +242,31 @@ def test_resumed_partial_tracking_equals_a_partial_track_to_the_bit(short_cfg):
     assert states[0] is not None and states[-1] is None  # the last read (nb // 2) passed only the first
     full = m.pulse()  # a full track resumed from a partial one's checkpoints
     np.testing.assert_array_equal(full.bpm_y, m.pulse(force_tracking=True).bpm_y)
+
+
+def test_final_truth_emittance_resumed_equals_a_full_track_to_the_bit(short_cfg):
+    """The truth after a correction window (studies): a track resumed from the
+    previous one's checkpoints, with the condition's beam matrices, gives the
+    bits of a full track's final bunch, for kick changes up- and downstream and
+    a change of condition."""
+    from clic_vacc.engine import kernels
+
+    def full_track(m):
+        _, fin = m.track_truth()
+        return (kernels.projected_emittance(fin.weight, fin.energy, fin.x, fin.xp, fin.sigx),
+                kernels.projected_emittance(fin.weight, fin.energy, fin.y, fin.yp, fin.sigy))
+
+    m = Machine(short_cfg, seed=4)
+    corrected_state(m)
+    n = m.n_correctors
+    ky = m.corrector_kicks()[1].copy()
+    rng = np.random.default_rng(2)
+    resume = None
+    for q in (n // 2, n - 4, n // 5, n // 2 + 3):
+        ky[q:q + 2] += rng.uniform(-2e-6, 2e-6, 2)
+        m.set_corrector_kicks(y=ky)
+        ex, ey, resume = m.final_truth_emittance(resume)
+        assert (ex, ey) == full_track(m) and resume is not None
+    m.set_bunch_population(0.1 * m.condition.population)
+    ex, ey, resume = m.final_truth_emittance(resume)  # another condition: its own beam matrices
+    assert (ex, ey) == full_track(m)

@@ -37,7 +37,7 @@ from .linear_model import ConditionCache
 from .machine_settings import MachineSettings
 from .misalignment import Misalignment
 from .optics import DesignOptics, design_optics
-from .pulse import NoiseFreePulses, Pulse, bpm_readings, final_emittance, read_range, track
+from .pulse import NoiseFreePulses, Pulse, bpm_readings, final_emittance, final_truth_emittance, read_range, track
 from .test_pattern import BeamAccount, TestPattern, TestPulses
 from .tracking import Tracker
 
@@ -189,25 +189,12 @@ class Machine(MachineSettings):
         return out, fin
 
     def final_truth_emittance(self, resume=None) -> tuple[float, float, object]:
-        """(gamma eps_x, gamma eps_y [m rad], resume) at the line end for the
-        applied settings, noise-free: the same bits as track_truth's final
-        bunch, from a track that starts at the last checkpoint of `resume`
-        (this method's previous return, a tracking.Resume) upstream of the
-        first changed kick; the beam matrices are the condition's
-        (ConditionCache.final_sigma: they depend on nothing else). Leaves
-        the pulses' own checkpoints alone. With ground motion: a full track."""
+        """(gamma eps_x, gamma eps_y [m rad], resume) at the line end for the applied
+        settings, noise-free, from a track resumed from `resume` (pulse.final_truth_emittance)."""
         kx, ky = self.errors.applied_kicks(self._kx, self._ky)
-        c = self.condition
-        if self.ground is not None:
-            _, fin = self.track_truth()
-            sigx, sigy, resume = fin.sigx, fin.sigy, None
-        else:
-            lon, e0 = self.conditions.longitudinal(c)
-            _, fin, resume = self.tracker.track_resumed(lon, e0, kx, ky, self.misalignment, resume)
-            sigx, sigy = self.conditions.final_sigma(c)
-        ex = kernels.projected_emittance(fin.weight, fin.energy, fin.x, fin.xp, sigx)
-        ey = kernels.projected_emittance(fin.weight, fin.energy, fin.y, fin.yp, sigy)
-        return ex, ey, resume
+        moving = self.ground is not None
+        mis = self.current_misalignment() if moving else self.misalignment
+        return final_truth_emittance(self.tracker, self.conditions, mis, self.condition, kx, ky, resume, moving)
 
     def emittance_profile(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(s at BPMs [m], gamma eps_x, gamma eps_y [m rad]) for the applied settings."""

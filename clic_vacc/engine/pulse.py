@@ -273,6 +273,27 @@ def track(tracker: Tracker, cache: ConditionCache, mis: Misalignment, c: Conditi
     return tracker.track(lon, e0, kx, ky, mis, **kw)
 
 
+def final_truth_emittance(tracker: Tracker, cache: ConditionCache, mis: Misalignment, c: Condition, kx, ky,
+                          resume=None, moving: bool = False) -> tuple[float, float, object]:
+    """(gamma eps_x, gamma eps_y [m rad], resume) at the line end under condition
+    c with kicks kx, ky [rad], noise-free: the same bits as a full track's final
+    bunch, from a track that starts at the last checkpoint of `resume` (this
+    function's previous return, a tracking.Resume) upstream of the first
+    changed kick; the beam matrices are the condition's
+    (ConditionCache.final_sigma: they depend on nothing else). Leaves the
+    pulses' own checkpoints alone. moving (ground motion): a full track."""
+    if moving:
+        _, fin, _ = track(tracker, cache, mis, c, kx, ky, want_profile=True)
+        sigx, sigy, resume = fin.sigx, fin.sigy, None
+    else:
+        lon, e0 = cache.longitudinal(c)
+        _, fin, resume = tracker.track_resumed(lon, e0, kx, ky, mis, resume)
+        sigx, sigy = cache.final_sigma(c)
+    ex = kernels.projected_emittance(fin.weight, fin.energy, fin.x, fin.xp, sigx)
+    ey = kernels.projected_emittance(fin.weight, fin.energy, fin.y, fin.yp, sigy)
+    return ex, ey, resume
+
+
 def final_emittance(weight, energy, ux, uy, sigx, sigy) -> tuple[float, float]:
     """Normalized projected emittances (x, y) [m rad] of macroparticles (u, u') and beam matrices."""
     ex = kernels.projected_emittance(weight, energy, ux[:, 0].copy(), ux[:, 1].copy(), sigx)
