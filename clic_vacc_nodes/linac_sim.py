@@ -281,7 +281,7 @@ class LinacSim(Node):
         self.done = threading.Event()  # pulse thread finished (max_pulses, error or stop)
         self._thread: threading.Thread | None = None
         self.pulses = 0
-        self.missed_slots = 0  # fixed-rate pulse slots skipped after a slow pulse (not during start-up)
+        self.schedule = None  # the pulse slots (PulseSchedule), made when the pulse thread starts
         self._warmed = False  # start-up over (first pulse made, start condition's model built)
         self.error: BaseException | None = None
         self._last_status_t = time.monotonic()
@@ -591,10 +591,14 @@ class LinacSim(Node):
                 dims=[("pulse_id+eps_y+eps_x", 1 + 2 * n), ("bpm", n)]))
         self.pulses = pid
 
+    @property
+    def missed_slots(self) -> int:
+        """Fixed-rate pulse slots skipped after a slow pulse (not during start-up), in total."""
+        return self.schedule.missed if self.schedule is not None else 0
+
     def _status(self) -> None:
         # slots a stall has already put beyond the catch-up window count now, not at the next pulse
         self.schedule.account()
-        self.missed_slots = self.schedule.missed
         # stamped when the counts are read: building the statuses can take a while on a starved box
         stamp = self.get_clock().now().to_msg()
         now = time.monotonic()
@@ -692,7 +696,6 @@ class LinacSim(Node):
                 warming = self._warming_up()
                 self._warmed = self._warmed or not warming
                 schedule.pulse_done(warming_up=warming)
-                self.missed_slots = schedule.missed
                 if not schedule.period:
                     # free running: let the executor thread (setpoints) take
                     # the GIL now, not after the 5 ms switch interval

@@ -285,16 +285,14 @@ class ConditionCache:
         with self._lock:
             return len(self._wanted) + sum(1 for e in self._entries.values() if e.building)
 
-    def close(self, timeout_s: float = 30.0) -> bool:
+    def close(self, timeout_s: float = 30.0) -> None:
         """Stop the background builder after its current build (waited for,
-        at most timeout_s [s]: a cold numba cache makes a build long); -> whether it ended."""
+        at most timeout_s [s]: a cold numba cache makes a build long)."""
         with self._lock:
             self._closed = True
             self._wake.notify_all()
         if self._worker is not None:
             self._worker.join(timeout=timeout_s)
-            return not self._worker.is_alive()
-        return True
 
     def clear(self) -> None:
         with self._lock:

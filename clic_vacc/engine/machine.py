@@ -192,9 +192,8 @@ class Machine(MachineSettings):
         """(gamma eps_x, gamma eps_y [m rad], resume) at the line end for the applied
         settings, noise-free, from a track resumed from `resume` (pulse.final_truth_emittance)."""
         kx, ky = self.errors.applied_kicks(self._kx, self._ky)
-        moving = self.ground is not None
-        mis = self.current_misalignment() if moving else self.misalignment
-        return final_truth_emittance(self.tracker, self.conditions, mis, self.condition, kx, ky, resume, moving)
+        return final_truth_emittance(self.tracker, self.conditions, self.current_misalignment(), self.condition,
+                                     kx, ky, resume, moving=self.ground is not None)
 
     def emittance_profile(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(s at BPMs [m], gamma eps_x, gamma eps_y [m rad]) for the applied settings."""
