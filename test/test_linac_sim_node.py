@@ -1104,7 +1104,13 @@ def test_flood_of_new_conditions_never_stalls_the_pulse_loop(tmp_path):
         statuses = [(st, kv) for st, kv in _diag_statuses(lis, "linac_sim/machine") if st.message == "running"]
         stamps = [a.header.stamp.sec + 1e-9 * a.header.stamp.nanosec for a in lis.snapshot(cv.TOPIC_DIAGNOSTICS)
                   for st in a.status if st.name == "linac_sim/machine" and st.message == "running"]
-    gaps = np.diff(stamps)
+        # the status period is checked from the end of the start-up on (the first status whose model
+        # builder has built a model): the start-up's first pulses are slow by rule (a 4.8 s gap beside
+        # two busy loops), and the flood comes after it
+        ready = next(a.header.stamp.sec + 1e-9 * a.header.stamp.nanosec for a in lis.snapshot(cv.TOPIC_DIAGNOSTICS)
+                     for st in a.status if st.name == "linac_sim/model_builder"
+                     and int({v.key: v.value for v in st.values}["models_built"]) >= 1)
+    gaps = np.diff([t for t in stamps if t >= ready])
     pulses = [f.pulse_id for f in frames if t0_wall <= f.stamp_ns * 1e-9 <= t1_wall]  # during the flood
     seen = {f.state.bunch_population for f in frames} & set(populations)
     pending = max(int(kv["models_pending"]) for _, kv in statuses)
