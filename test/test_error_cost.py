@@ -49,13 +49,19 @@ def test_collect_groups_levels_pulses_and_baseline_and_writes_table_and_figure(t
     jit += [_record("DW", 9, None, {"energy_jitter": 1e-2}, status="failed")]
     jit += [_record("DW", 1, 1e-8, {"energy_jitter": 1e-3, "bpm_scale_error_rms": 0.1})]
     _write(str(root / "energy"), jit)
+    from clic_vacc.engine.profiles import load_profile
+    _write(str(root / "profile"), [_record("DW", s, 3e-8 * s, load_profile("operational")) for s in (1, 2, 3)])
     rows, notes = error_cost.collect([str(root)])
     mine = {(r["level"], r["pulses"]): r for r in rows if r["error"] == "energy_jitter"}
     assert set(mine) == {(0.0, 1), (1e-3, 1), (1e-2, 1), (1e-2, 4)}
     assert mine[(1e-2, 1)]["median"] == pytest.approx(80e-8) and mine[(1e-2, 1)]["n"] == 3
     assert mine[(0.0, 1)]["median"] == pytest.approx(2e-8)
     assert any("failed task" in n for n in notes) and any("unplaced" in n for n in notes)
+    assert sum("unplaced" in n for n in notes) == 1  # the profile's records are placed
+    (prof,) = [r for r in rows if r["error"] == "profile operational"]
+    assert prof["median"] == pytest.approx(6e-8) and prof["n"] == 3
     text = error_cost.table(rows)
+    assert "| profile operational | - | 1 | DW | 3 | 6 | " in text and "| 3 | 3/3 |" in text  # 6 / 2 against no error
     # median 8e-8 at 1e-3, 80e-8 at 1e-2: 10e-8 at 1e-3 * 10**(log(10/8)/log(10))
     expect = 1e-3 * 10 ** (math.log10(10 / 8))
     assert f"| energy_jitter | 1 | DW | {expect:.3g} |" in text

@@ -97,13 +97,16 @@ def collect(roots: list[str]) -> tuple[list[dict], list[str]]:
                          f"{r.get('machine_overrides')}: {str(r.get('error', ''))[:120]}")
             continue
         place = classify(r.get("machine_overrides") or {})
-        if place is None:
+        profile = _profile_of(r.get("machine_overrides") or {})
+        if profile is not None:
+            place = ("profile " + profile, 0.0)
+        elif place is None:
             notes.append(f"unplaced: {r.get('recipe')} seed {r.get('seed')} {r.get('machine_overrides')}")
             continue
         pulses = int((r.get("overrides") or {}).get("pulses", 1))
         key = (place[0], place[1], pulses, r["machine"], r["recipe"], r["bpm_resolution"])
         groups.setdefault(key, {})[r["seed"]] = r  # one record per machine (the latest)
-    rows = []
+    rows, profiles = [], []
     for (error, level, pulses, machine, recipe, res), by_seed in groups.items():
         rs = list(by_seed.values())
         ey = np.array([np.inf if r.get("emittance_y") is None else float(r["emittance_y"]) for r in rs])
@@ -112,10 +115,30 @@ def collect(roots: list[str]) -> tuple[list[dict], list[str]]:
                    kept=sum(keeps_beam(r.get("transmission")) for r in rs), seeds=sorted(by_seed))
         if error == "baseline":
             rows += [dict(row, error=name) for name in ERRORS]
+        elif error.startswith("profile "):
+            profiles.append(row)
         else:
             rows.append(row)
     rows.sort(key=lambda r: (list(ERRORS).index(r["error"]), r["pulses"], _recipe_rank(r["recipe"]), r["level"]))
-    return rows, notes
+    profiles.sort(key=lambda r: (r["error"], r["pulses"], _recipe_rank(r["recipe"])))
+    return rows + profiles, notes
+
+
+PROFILES = ("operational", "operational:noisy")  # the named profiles a record's overrides may equal
+
+
+def _profile_of(machine_overrides: dict) -> str | None:
+    """The named profile (`PROFILES`) a record's machine overrides are exactly, or None."""
+    from ..engine.profiles import load_profile
+
+    if not machine_overrides:
+        return None
+    for name in PROFILES:
+        base, _, variant = name.partition(":")
+        if {k: float(v) for k, v in load_profile(base, variant or None).items()} == \
+                {k: float(v) for k, v in machine_overrides.items()}:
+            return name
+    return None
 
 
 def _recipe_rank(recipe: str) -> int:
@@ -151,13 +174,14 @@ def table(rows: list[dict]) -> str:
     """The markdown table and the seed-DW crossings."""
     lines = ["| error | level | pulses | recipe | n | median | p10 | p90 | median / no error | beam kept |",
              "|---|---|---|---|---|---|---|---|---|---|"]
-    base = {r["recipe"]: r["median"] for r in rows if r["level"] == 0.0}
+    base = {r["recipe"]: r["median"] for r in rows if r["level"] == 0.0 and r["error"] in ERRORS}
     first = next(iter(ERRORS))
     for r in rows:
-        if r["level"] == 0.0 and r["error"] != first:
+        if r["level"] == 0.0 and r["error"] != first and r["error"] in ERRORS:
             continue  # the baseline is listed once, as "none"
         ratio = r["median"] / base[r["recipe"]] if r["recipe"] in base else float("nan")
-        lines.append(f"| {'none' if r['level'] == 0.0 else r['error']} | {r['level']:g} | {r['pulses']} | "
+        name = r["error"] if r["error"] not in ERRORS else ("none" if r["level"] == 0.0 else r["error"])
+        lines.append(f"| {name} | {'-' if name.startswith('profile') else format(r['level'], 'g')} | {r['pulses']} | "
                      f"{r['recipe']} | {r['n']} | {_e8(r['median'])} | {_e8(r['p10'])} | {_e8(r['p90'])} | "
                      f"{ratio:.3g} | {r['kept']}/{r['n']} |")
     lines += ["", "Level at which the median reaches the seed's DW 10e-8 m rad (log-log between the "
@@ -178,9 +202,9 @@ def table(rows: list[dict]) -> str:
 def _curves(rows: list[dict]) -> dict[tuple, list[tuple[float, float]]]:
     """(error, pulses, recipe) -> [(level, median)], the level-0 baseline included in every pulses curve."""
     out: dict[tuple, list] = {}
-    base = {(r["error"], r["recipe"]): r["median"] for r in rows if r["level"] == 0.0}
+    base = {(r["error"], r["recipe"]): r["median"] for r in rows if r["level"] == 0.0 and r["error"] in ERRORS}
     for r in rows:
-        if r["level"] != 0.0:
+        if r["level"] != 0.0 and r["error"] in ERRORS:
             out.setdefault((r["error"], r["pulses"], r["recipe"]), []).append((r["level"], r["median"]))
     for (error, pulses, recipe), pts in out.items():
         if (error, recipe) in base:
