@@ -21,6 +21,10 @@ the machine interface (so it runs in-process and over ROS):
    apply `gain` times the kick change; the next step takes the next window,
    cycling along the line.
 
+With method 'one-to-one' (no test beam) no pattern is set: every step
+averages every * averages nominal pulses and steers the nominal readings
+toward zero (orbit feedback).
+
 On stop the pattern is switched off and every applied kick is known
 (FeedbackResult); the interface's faults (foreign change, machine lost)
 propagate unchanged, as from the procedure.
@@ -44,7 +48,7 @@ RESPONSES = ("measured", "model")
 @dataclass
 class FeedbackSettings:
     """every: a test pulse every `every` pulses; averages: pattern cycles averaged per step
-    (a step takes every * n_tests * averages pulses); gain: fraction of each window's
+    (a step takes every * n_tests * averages pulses; one-to-one: every * averages); gain: fraction of each window's
     solution applied; responses_from: 'measured', 'model' or a callable
     (iface, conditions) -> {BeamCondition: (R_x, R_y)} of full-line matrices [m/rad];
     max_pulses: stop after this many pulses of the feedback loop (the start-up's not counted)."""
@@ -124,7 +128,7 @@ def run_feedback(iface: MachineInterface, settings: CorrectionSettings, fb: Feed
 def _run(iface, settings, fb, stop, progress) -> FeedbackResult:
     lay = iface.layout
     terms = test_beams(settings, lay.bpm_resolution)
-    if not terms:
+    if not terms and settings.method != "one-to-one":
         raise ValueError(f"feedback: method {settings.method!r} has no test beam to interleave")
     conds = [NOMINAL] + [c for c, _ in terms]
     p0 = iface.pulses_used()
@@ -136,11 +140,12 @@ def _run(iface, settings, fb, stop, progress) -> FeedbackResult:
     response_pulses = iface.pulses_used() - p0
     kx, ky = (np.asarray(v, dtype=float).copy() for v in iface.correctors())
     result = FeedbackResult(kx, ky, response_pulses=response_pulses)
-    iface.set_test_pattern(pattern_of(fb.every, [c for c, _ in terms]))
+    if terms:  # one-to-one reads the nominal pulses only: no pattern
+        iface.set_test_pattern(pattern_of(fb.every, [c for c, _ in terms]))
     p_loop = iface.pulses_used()  # max_pulses counts the feedback's own pulses, after the start-up
     wins = windows_for(lay, settings)
     limit = lay.corrector_limit
-    span = int(fb.every) * len(terms) * int(fb.averages)
+    span = int(fb.every) * max(len(terms), 1) * int(fb.averages)
     nominal_pop = lay.nominal_population
     step = 0
     ok = False
@@ -195,7 +200,8 @@ def _run(iface, settings, fb, stop, progress) -> FeedbackResult:
         ok = True
     finally:
         try:
-            iface.set_test_pattern(TestPattern())  # the test pulses stop with the feedback
+            if terms:
+                iface.set_test_pattern(TestPattern())  # the test pulses stop with the feedback
         except Exception:
             if ok:  # after a fault the fault is the news, not this
                 raise

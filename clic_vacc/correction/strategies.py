@@ -1,0 +1,249 @@
+"""What the control room does while the machine drifts: the strategies of the operation study.
+
+Each strategy is written once against the machine interface
+(control.interface), so it runs on the in-process machine and over ROS. A
+run lasts `duration_pulses` pulses of the interface (pulse n at n / 50 s),
+from a machine the caller has corrected. The strategies (`Strategy.parse`
+reads their names):
+
+* ``none``: nominal pulses only.
+* ``one-to-one[:N]``: orbit feedback on the nominal pulses alone (no test
+  pulse): every step averages N nominal pulses (default 50, 1 s), solves one
+  window of the procedure's one-to-one least squares (correction.solver, the
+  procedure's windows and SVD cut) and applies `gain` times the change;
+  successive steps cycle along the line. Window by window rather than one
+  solve of the whole line: it is the procedure's own one-to-one solve, the
+  cadence is the same as the DW feedback's (so the two differ only in the
+  test beams), and a window's SVD stays small on full A (685 correctors).
+* ``periodic-DW:T``: every T s of machine time a full dedicated DW procedure
+  (correction.loop.run_correction, its responses measured anew), nominal
+  pulses in between. Every pulse of the procedure is dedicated beam time,
+  nominal-condition pulses included (its kicked-corrector responses are no
+  luminosity): `StrategyRun.dedicated` is True while it runs.
+* ``DW-feedback:k``: the interleaved DW feedback (correction.feedback), a test
+  pulse every k pulses (N/10 at p0 +- delta), so a fraction 1/k of the beam.
+* ``DFS-online:k``: the same feedback with the DFS method and a per-mille
+  energy test beam (p0 + 1e-3, nominal charge), the test beam of the on-line
+  DFS of Pfingstner, Adli, Schulte, PRAB 20, 011006 (2017); a test pulse every k.
+
+The feedbacks take their responses from `responses` ({BeamCondition: (R_x, R_y)}
+full-line matrices [m/rad]), which the caller measures outside the run (the
+operation study: on the static machine before machine time 0), so no start-up
+measurement falls inside the run.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Callable
+
+from ..control.interface import MachineInterface
+from .feedback import FeedbackSettings, run_feedback
+from .loop import run_correction
+from .settings import NOMINAL, CorrectionSettings
+
+KINDS = ("none", "one-to-one", "periodic-DW", "DW-feedback", "DFS-online")
+DFS_ONLINE_DELTA = 1e-3  # per-mille energy change of the test beam (Pfingstner et al. 2017)
+ONE_TO_ONE_PULSES = 50  # nominal pulses averaged per one-to-one step (1 s at 50 Hz)
+CHUNK = 500  # nominal pulses per acquisition between corrections (memory only)
+# the name of each kind's parameter (error messages)
+_PARAM = {"one-to-one": "pulses", "periodic-DW": "period_s", "DW-feedback": "every", "DFS-online": "every"}
+
+
+class StrategyError(ValueError):
+    """A strategy name or parameter that cannot run."""
+
+
+@dataclass(frozen=True)
+class Strategy:
+    """One strategy: kind (KINDS) and its parameter; gain [1] and averages (pattern
+    cycles per step) of the feedbacks.
+
+    every: a test pulse every `every` pulses (DW-feedback, DFS-online; >= 2);
+    period_s: machine time between the starts of two procedures [s] (periodic-DW; > 0);
+    pulses: nominal pulses per one-to-one step (>= 2)."""
+
+    kind: str
+    every: int | None = None
+    period_s: float | None = None
+    pulses: int | None = None
+    gain: float = 0.5
+    averages: int = 2
+
+    def __post_init__(self):
+        if self.kind not in KINDS:
+            raise StrategyError(f"unknown strategy {self.kind!r}; known: {', '.join(KINDS)} "
+                                "(periodic-DW:T [s], DW-feedback:k, DFS-online:k, one-to-one[:N])")
+        if self.kind in ("DW-feedback", "DFS-online"):
+            if self.every is None or isinstance(self.every, bool) or int(self.every) != self.every or self.every < 2:
+                raise StrategyError(f"{self.kind}: k (a test pulse every k pulses) must be an integer >= 2, "
+                                    f"got {self.every!r} (k = 1 would leave no luminosity pulse)")
+        if self.kind == "periodic-DW":
+            if self.period_s is None or not math.isfinite(self.period_s) or self.period_s <= 0:
+                raise StrategyError(f"periodic-DW: the period T must be > 0 s, got {self.period_s!r}")
+        if self.kind == "one-to-one" and (self.pulses is None or int(self.pulses) != self.pulses or self.pulses < 2):
+            raise StrategyError(f"one-to-one: nominal pulses per step must be an integer >= 2, got {self.pulses!r}")
+        if not (isinstance(self.gain, (int, float)) and 0.0 < self.gain <= 1.0):
+            raise StrategyError(f"{self.kind}: gain must be in (0, 1], got {self.gain!r}")
+        if isinstance(self.averages, bool) or int(self.averages) != self.averages or self.averages < 1:
+            raise StrategyError(f"{self.kind}: averages must be an integer >= 1, got {self.averages!r}")
+
+    @classmethod
+    def parse(cls, text: str, **options) -> "Strategy":
+        """'none', 'one-to-one[:N]', 'periodic-DW:T', 'DW-feedback:k', 'DFS-online:k';
+        options: gain, averages (StrategyError on anything else)."""
+        unknown = set(options) - {"gain", "averages"}
+        if unknown:
+            raise StrategyError(f"unknown strategy option(s) {sorted(unknown)}; known: averages, gain")
+        kind, sep, arg = str(text).strip().partition(":")
+        if kind not in KINDS:
+            cls(kind)  # raises with the list of kinds
+        if kind == "none":
+            if sep:
+                raise StrategyError("strategy 'none' takes no parameter")
+            return cls(kind, **options)
+        if kind == "one-to-one" and not sep:
+            return cls(kind, pulses=ONE_TO_ONE_PULSES, **options)
+        if not sep or not arg:
+            raise StrategyError(f"strategy {kind!r} needs its parameter: {kind}:<{_PARAM[kind]}>")
+        try:
+            value = float(arg)
+        except ValueError:
+            raise StrategyError(f"strategy {kind!r}: parameter {arg!r} is not a number") from None
+        if kind == "periodic-DW":
+            return cls(kind, period_s=value, **options)
+        if not value.is_integer():
+            raise StrategyError(f"strategy {kind!r}: {_PARAM[kind]} must be an integer, got {arg!r}")
+        if kind == "one-to-one":
+            return cls(kind, pulses=int(value), **options)
+        return cls(kind, every=int(value), **options)
+
+    @property
+    def name(self) -> str:
+        """The strategy's name as `parse` reads it (one-to-one without its default N)."""
+        if self.kind == "none":
+            return "none"
+        if self.kind == "one-to-one":
+            return "one-to-one" if self.pulses == ONE_TO_ONE_PULSES else f"one-to-one:{self.pulses}"
+        if self.kind == "periodic-DW":
+            return f"periodic-DW:{self.period_s:g}"
+        return f"{self.kind}:{self.every}"
+
+    @property
+    def nominal_test_fraction(self) -> float:
+        """The pattern's share of the beam (1/k for the feedbacks, else 0) [1]."""
+        return 1.0 / self.every if self.kind in ("DW-feedback", "DFS-online") else 0.0
+
+    def correction_settings(self, dw: CorrectionSettings | None = None) -> CorrectionSettings | None:
+        """The correction settings the strategy runs (None for 'none'): DW (periodic-DW,
+        DW-feedback; `dw`, default the seed's set-up), one-to-one, or DFS at a per-mille offset."""
+        dw = dw if dw is not None else CorrectionSettings(method="DW")
+        if self.kind in ("periodic-DW", "DW-feedback"):
+            return dw
+        if self.kind == "one-to-one":
+            return dataclasses.replace(dw, method="one-to-one", schedule=[])
+        if self.kind == "DFS-online":
+            return dataclasses.replace(dw, method="DFS", delta=DFS_ONLINE_DELTA, schedule=[])
+        return None
+
+    def conditions(self, bpm_resolution: float, dw: CorrectionSettings | None = None) -> list:
+        """The beam conditions whose responses the strategy's feedback needs (none for
+        'none' and periodic-DW, whose procedure measures its own)."""
+        if self.kind in ("none", "periodic-DW"):
+            return []
+        s = self.correction_settings(dw)
+        return [NOMINAL] + [c for c, _ in s.terms(bpm_resolution)]
+
+
+@dataclass
+class StrategyRun:
+    """A run's live state and its account (read by an observer of the pulses while it runs).
+
+    dedicated: a dedicated procedure is running now (its pulses are no luminosity);
+    dedicated_pulses: pulses of the dedicated procedures; procedures: how many ran;
+    steps: feedback window steps; pulses: the run's pulses (interface count)."""
+
+    strategy: Strategy
+    dedicated: bool = False
+    dedicated_pulses: int = 0
+    procedures: int = 0
+    steps: int = 0
+    pulses: int = 0
+    beam: dict = field(default_factory=dict)  # the interface's beam account at the end
+
+
+def _nominal_pulses(iface: MachineInterface, n: int) -> None:
+    while n > 0:
+        k = min(CHUNK, n)
+        iface.acquire(k)
+        n -= k
+
+
+def run_strategy(iface: MachineInterface, strategy: Strategy, duration_pulses: int,
+                 responses: dict | None = None, dw: CorrectionSettings | None = None,
+                 run: StrategyRun | None = None,
+                 progress: Callable[[dict], None] | None = None) -> StrategyRun:
+    """Run `strategy` for `duration_pulses` pulses of the interface from the machine as it is.
+
+    responses: {BeamCondition: (R_x, R_y)} for `strategy.conditions(...)` (the feedbacks;
+    KeyError naming the condition if one is missing); dw: the DW settings (default
+    CorrectionSettings(method='DW')); run: the StrategyRun to update (an observer may hold
+    it). The last feedback step or procedure window may end up to one step after
+    `duration_pulses` (a step is never cut); the caller counts only the pulses it wants.
+    """
+    if isinstance(duration_pulses, bool) or int(duration_pulses) != duration_pulses or duration_pulses < 0:
+        raise StrategyError(f"duration must be a whole number of pulses >= 0, got {duration_pulses!r}")
+    run = run if run is not None else StrategyRun(strategy)
+    p0 = iface.pulses_used()
+    end = p0 + int(duration_pulses)
+    kind = strategy.kind
+    if kind == "none":
+        _nominal_pulses(iface, end - p0)
+    elif kind == "periodic-DW":
+        period = max(1, int(round(strategy.period_s * 50.0)))
+        settings = strategy.correction_settings(dw)
+        next_start = p0 + period
+        while iface.pulses_used() < end:
+            now = iface.pulses_used()
+            if now < next_start:
+                _nominal_pulses(iface, min(next_start, end) - now)
+                continue
+            run.dedicated = True
+            try:
+                run_correction(iface, settings, stop=lambda: iface.pulses_used() >= end)
+            finally:
+                run.dedicated = False
+            run.dedicated_pulses += iface.pulses_used() - now
+            run.procedures += 1
+            next_start = now + period  # T from one start to the next; back to back if a run is longer
+    else:
+        settings = strategy.correction_settings(dw)
+        need = strategy.conditions(iface.layout.bpm_resolution, dw)
+        if responses is None:
+            raise StrategyError(f"{strategy.name}: give the responses (measured before the run); "
+                                "a start-up measurement would fall inside the run")
+        missing = [c for c in need if c not in responses]
+        if missing:
+            raise KeyError(f"{strategy.name}: no response given for condition(s) {missing}")
+        if kind == "one-to-one":
+            fb = FeedbackSettings(every=int(strategy.pulses), averages=1, gain=strategy.gain,
+                                  responses_from=lambda _iface, conds: {c: responses[c] for c in conds},
+                                  max_pulses=end - p0)
+        else:
+            fb = FeedbackSettings(every=int(strategy.every), averages=int(strategy.averages), gain=strategy.gain,
+                                  responses_from=lambda _iface, conds: {c: responses[c] for c in conds},
+                                  max_pulses=end - p0)
+
+        def step(entry):
+            run.steps += 1
+            if progress is not None:
+                progress(entry)
+        run_feedback(iface, settings, fb, progress=step)
+    run.pulses = iface.pulses_used() - p0
+    run.beam = iface.beam_account()
+    return run
+
+
+__all__ = ["CHUNK", "DFS_ONLINE_DELTA", "KINDS", "ONE_TO_ONE_PULSES", "Strategy", "StrategyError", "StrategyRun",
+           "run_strategy"]
