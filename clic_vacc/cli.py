@@ -6,6 +6,7 @@ Commands:
   correct run one correction in-process and report before/after
   study   methods x machines x seeds x BPM resolutions, parallel (Dask), resumable
   summary re-make the summary and plots of a study directory
+  operation strategies against time on drifting machines (docs/operation.md), resumable
   twiss   design optics (beta, phase advance, energy) and dispersion along s,
           slice offsets and slice emittance along the bunch at chosen s
   export  write a built machine as JSON or CSV tables (or an xtrack line / MAD-X sequence)
@@ -159,6 +160,34 @@ def cmd_summary(args) -> int:
     results = study_results(args.out)
     files = write_summary(results, args.out) + plot_study(results, args.out)
     print(open(files[2], encoding="utf-8").read())
+    return 0
+
+
+def cmd_operation(args) -> int:
+    from .studies.operation import (make_operation_tasks, operation_results, plot_operation, run_operation_study,
+                                    write_operation_summary)
+
+    _file_backend()
+    if args.summary_only:
+        results = operation_results(args.out)
+    else:
+        over = json.loads(args.set) if args.set else {}
+        if not isinstance(over, dict):
+            raise ValueError("--set must be a JSON object")
+        tasks = make_operation_tasks(args.machines.split(","), range(args.first_seed, args.first_seed + args.seeds),
+                                     [s for s in args.strategies.split(",") if s], args.duration,
+                                     profile=args.profile, machine_overrides=over,
+                                     settings=json.loads(args.settings or "{}"),
+                                     options=json.loads(args.options or "{}"), sample_s=args.sample,
+                                     bpm_resolution=args.bpm_resolution)
+        print(f"operation: {len(tasks)} tasks -> {args.out}", flush=True)
+        t0 = time.perf_counter()
+        results = run_operation_study(tasks, args.out, workers=args.workers, scheduler=args.scheduler,
+                                      progress_bar=not args.quiet)
+        print(f"{len(results)} results, wall time {time.perf_counter() - t0:.1f} s")
+    files = write_operation_summary(results, args.out) + plot_operation(results, args.out)
+    print(open(files[1], encoding="utf-8").read())
+    print("files: " + ", ".join(files))
     return 0
 
 
@@ -385,6 +414,30 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--out", default="out/study")
     sp.add_argument("--quiet", action="store_true")
     sp.set_defaults(fn=cmd_study)
+
+    sp = sub.add_parser("operation", help="the operation study: strategies against time on drifting machines "
+                                          "(docs/operation.md), parallel and resumable")
+    sp.add_argument("--machines", default="A")
+    sp.add_argument("--seeds", type=int, default=10, help="number of random machines")
+    sp.add_argument("--first-seed", type=int, default=1)
+    sp.add_argument("--strategies", default="none,one-to-one,periodic-DW:600,DW-feedback:10,DW-feedback:50,"
+                                            "DW-feedback:200,DW-feedback:1000,DFS-online:10",
+                    help="comma list (correction/strategies.py): none, one-to-one[:N pulses a step], "
+                         "periodic-DW:T [s], DW-feedback:k, DFS-online:k (a test pulse every k pulses)")
+    sp.add_argument("--duration", type=float, default=3600.0, help="machine time of each run [s]")
+    sp.add_argument("--sample", type=float, default=30.0, help="machine time per recorded sample [s]")
+    sp.add_argument("--profile", default="operational:noisy", help="parameter profile ('' = none), before --set")
+    sp.add_argument("--set", help="JSON of machine parameter overrides after the profile, e.g. "
+                                  "'{\"final_energy\": 20e9}'")
+    sp.add_argument("--settings", help="JSON of CorrectionSettings overrides of the DW set-up")
+    sp.add_argument("--options", help='JSON of strategy options for every feedback: {"gain": 0.5, "averages": 2}')
+    sp.add_argument("--bpm-resolution", type=float, help="BPM resolution [m] (default: the machine file's)")
+    sp.add_argument("--workers", type=int, help="local worker processes (default: all cores; 0 = in this process)")
+    sp.add_argument("--scheduler", help="address of an existing Dask scheduler (tcp://host:8786)")
+    sp.add_argument("--out", default="out/operation")
+    sp.add_argument("--summary-only", action="store_true", help="re-make the summary and figures of --out only")
+    sp.add_argument("--quiet", action="store_true")
+    sp.set_defaults(fn=cmd_operation)
 
     sp = sub.add_parser("summary", help="re-make the summary and plots of a study directory")
     sp.add_argument("--out", default="out/study")

@@ -157,3 +157,51 @@ def slice_emittance(diags, ax=None, plane: str = "y", initial: float | None = No
         ax.axhline(initial, color="0.5", ls=":", lw=1.0, label="injected")
     return _along_bunch(ax, diags, lambda d: d.emittance_y if plane == "y" else d.emittance_x,
                         rf"slice $\gamma\epsilon_{plane}$ [m rad]", title, log=True)
+
+
+# ------------------------------------------------------------------ operation
+def _median_over(rs, field: str) -> tuple[np.ndarray, np.ndarray]:
+    """(t [s], median over the runs of samples[field]) on the runs' common sample times."""
+    n = min(len(r["samples"]["t_s"]) for r in rs)
+    t = np.asarray(rs[0]["samples"]["t_s"][:n], dtype=float)
+    v = np.array([[np.nan if x is None else x for x in r["samples"][field][:n]] for r in rs], dtype=float)
+    with np.errstate(all="ignore"):
+        return t, np.nanmedian(v, axis=0)
+
+
+def emittance_vs_time(results_by_strategy: dict[str, list[dict]], ax=None, title: str | None = None):
+    """Operation study: median over machines of the mean gamma eps_y of the delivered pulses in
+    each sample interval [m rad] against machine time [min], one curve per strategy; the median
+    static optimum (the DW-corrected static machines) dotted."""
+    ax = _axes(ax)
+    static = []
+    for name, rs in results_by_strategy.items():
+        t, v = _median_over(rs, "eps_mean")
+        ax.semilogy(t / 60.0, v, lw=1.0, label=f"{name} (n={len(rs)})")
+        static += [r["static_emittance_y"] for r in rs]
+    if static:
+        ax.axhline(float(np.median(static)), color="k", ls=":", lw=1.0, label="static optimum (median)")
+    return _finish(ax, "machine time [min]", r"$\gamma\epsilon_y$ of delivered pulses [m rad]", title, legend=7)
+
+
+def emittance_vs_test_fraction(results_by_strategy: dict[str, list[dict]], ax=None, title: str | None = None):
+    """Operation study, the trade-off: median time-averaged gamma eps_y [m rad] (bars: 10th-90th
+    percentile over machines) against the fraction of the beam spent on tests [1] (symlog: the
+    strategies without tests at 0), one point per strategy; the median static optimum dotted."""
+    ax = _axes(ax)
+    static = []
+    for name, rs in results_by_strategy.items():
+        y = np.array([np.inf if r["emittance_y_mean"] is None else r["emittance_y_mean"] for r in rs])
+        f = float(np.mean([r["test_fraction"] or 0.0 for r in rs]))
+        med = float(np.median(y))
+        lo, hi = (float(np.percentile(y, q)) if np.all(np.isfinite(y)) else np.nan for q in (10, 90))
+        ax.errorbar([f], [med], yerr=[[med - lo], [hi - med]] if np.isfinite(lo) else None, fmt="o", ms=5,
+                    capsize=3, label=name)
+        static += [r["static_emittance_y"] for r in rs]
+    if static:
+        ax.axhline(float(np.median(static)), color="k", ls=":", lw=1.0, label="static optimum (median)")
+    ax.set_yscale("log")
+    ax.set_xscale("symlog", linthresh=1e-4)
+    ax.set_xlim(left=-1e-5)
+    return _finish(ax, "fraction of the beam spent on tests", r"time-averaged $\gamma\epsilon_y$ [m rad]", title,
+                   legend=7)

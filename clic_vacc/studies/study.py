@@ -273,7 +273,9 @@ def run_study(tasks: list[Task], out_dir: str, workers: int | None = None, sched
     return _latest_by([r for r in load_results(path) if r.get("key") in keys], lambda r: r["key"])
 
 
-def _execute(todo, path, workers, scheduler, progress_bar):
+def _execute(todo, path, workers, scheduler, progress_bar, fn=None, failed=None, desc="study"):
+    """Run `todo` (tasks with a `key`) through fn(asdict(task)) (default run_task) on Dask workers,
+    appending each result to `path` as it finishes; failed(task, error) records a crash."""
     from dask.distributed import Client, LocalCluster, as_completed
     from tqdm import tqdm
 
@@ -286,9 +288,9 @@ def _execute(todo, path, workers, scheduler, progress_bar):
         cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None)
         client = Client(cluster)
     try:
-        futures = client.map(run_task, [dataclasses.asdict(t) for t in todo], pure=False)
+        futures = client.map(fn or run_task, [dataclasses.asdict(t) for t in todo], pure=False)
         task_of = dict(zip(futures, todo))
-        bar = tqdm(total=len(todo), desc="study", disable=not progress_bar)
+        bar = tqdm(total=len(todo), desc=desc, disable=not progress_bar)
         with open(path, "a", encoding="utf-8") as fh:
             if fh.tell() > 0 and not _ends_with_newline(path):
                 fh.write("\n")  # an interrupted write left half a line: keep new lines whole
@@ -296,7 +298,7 @@ def _execute(todo, path, workers, scheduler, progress_bar):
                 try:
                     res = fut.result()
                 except Exception as exc:  # noqa: BLE001 - a crashed task (or lost worker) is recorded
-                    res = failed_result(task_of[fut], f"task crashed: {type(exc).__name__}: {exc}")
+                    res = (failed or failed_result)(task_of[fut], f"task crashed: {type(exc).__name__}: {exc}")
                 if res.get("key") != task_of[fut].key:  # the worker keyed it with other files or version
                     print(f"study: warning: task {task_of[fut].key} came back with key {res.get('key')} "
                           f"(version {res.get('version')}): the worker's clic_vacc or machine files differ "
