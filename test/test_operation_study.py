@@ -1,0 +1,146 @@
+"""The operation study's strategies and runner (correction/strategies.py, studies/operation.py).
+
+Short machine A (cut at 20 GeV: 32 correctors, 78 BPMs), one machine, one minute
+of machine time per run: every strategy runs and reports, the runs are paired
+(the same machine at t = 0), a rerun does no task twice, one-to-one holds the
+orbit of a drifting machine, bad input is refused before anything runs.
+"""
+import json
+import os
+
+import numpy as np
+import pytest
+
+from clic_vacc.cli import main as cli_main
+from clic_vacc.control.in_process import InProcessMachine
+from clic_vacc.correction.strategies import Strategy, StrategyError, run_strategy
+from clic_vacc.engine.config import load_machine_config
+from clic_vacc.engine.machine import Machine
+from clic_vacc.studies.operation import (OperationTask, make_operation_tasks, operation_results, plot_operation,
+                                         run_operation_study, write_operation_summary)
+
+SHORT = {"final_energy": 20e9}
+STRATEGIES = ["none", "one-to-one", "periodic-DW:20", "DW-feedback:10", "DFS-online:10"]
+
+
+def _lines(path):
+    with open(path, encoding="utf-8") as fh:
+        return [ln for ln in fh if ln.strip()]
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(600)  # about 30 s unloaded: 5 runs of 3000 pulses and one static phase
+def test_every_strategy_runs_reports_and_resumes(tmp_path):
+    """The operational profile's noisy site with every operational error, 60 s per strategy."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    out = str(tmp_path / "op")
+    tasks = make_operation_tasks(["A"], [1], STRATEGIES, 60.0, profile="operational:noisy", machine_overrides=SHORT,
+                                 sample_s=10.0)
+    assert [t.strategy for t in tasks] == STRATEGIES
+    results = run_operation_study(tasks, out, workers=0)
+    by = {r["strategy_name"]: r for r in results}
+    assert sorted(by) == sorted(STRATEGIES)
+    for name, r in by.items():
+        assert r["status"] == "done" and r["error"] is None, (name, r.get("error"))
+        assert r["pulses"] == 3000 and r["pulses_run"] >= 3000
+        assert len(r["samples"]["t_s"]) == 6 and r["samples"]["t_s"][-1] == pytest.approx(60.0)
+        assert sum(r["samples"]["delivered"]) + sum(r["samples"]["tests"]) + sum(r["samples"]["lost"]) == 3000
+        assert np.isfinite(r["emittance_y_mean"]) and r["emittance_y_mean"] > 0
+        assert r["static_pulses"] > 0 and r["static_response_pulses"] > 0
+    # one static phase for the machine, shared: the same optimum, the same machine at t = 0
+    assert [r["static_cached"] for r in results] == [False] + [True] * (len(STRATEGIES) - 1)
+    assert len({r["static_emittance_y"] for r in results}) == 1
+    assert len({r["emittance_y_start"] for r in results}) == 1
+    # beam on tests: none and one-to-one spend none; the patterns 1/k; the procedures their own pulses
+    assert by["none"]["test_fraction"] == 0.0 and by["one-to-one"]["test_fraction"] == 0.0
+    assert by["one-to-one"]["steps"] >= 50  # 3000 pulses at 50 a step
+    for name in ("DW-feedback:10", "DFS-online:10"):
+        assert by[name]["test_pulses"] == 300 and by[name]["test_fraction"] == pytest.approx(0.1)
+        assert by[name]["steps"] > 10
+    p = by["periodic-DW:20"]
+    assert p["procedures"] == 2 and p["dedicated_pulses"] > 0  # at 20 s and 40 s (the next start, 60 s, is the end)
+    assert p["test_pulses"] == p["dedicated_pulses"]
+    assert p["test_fraction"] == pytest.approx(p["dedicated_pulses"] / 3000)
+    # a rerun does no task twice; a new strategy runs alone
+    path = os.path.join(out, "results.jsonl")
+    before = _lines(path)
+    again = run_operation_study(tasks, out, workers=0)
+    assert _lines(path) == before and sorted(r["key"] for r in again) == sorted(r["key"] for r in results)
+    more = make_operation_tasks(["A"], [1], STRATEGIES + ["DW-feedback:50"], 60.0, machine_overrides=SHORT,
+                                sample_s=10.0)
+    run_operation_study(more, out, workers=0)
+    added = _lines(path)[len(before):]
+    assert [json.loads(ln)["strategy"] for ln in added] == ["DW-feedback:50"]
+    # the summary and the figures
+    res = operation_results(out)
+    files = write_operation_summary(res, out) + plot_operation(res, out)
+    assert all(os.path.getsize(f) > 0 for f in files) and len(files) == 4
+    rows = json.load(open(files[0], encoding="utf-8"))
+    assert {r["strategy"] for r in rows} == set(STRATEGIES) | {"DW-feedback:50"}
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_one_to_one_holds_the_orbit_of_a_drifting_machine(tmp_path):
+    """Ground motion at ATL 1e-13 m^2/(s m) (a test scenario, 1e5 x the quiet site), no other error:
+    the free orbit (BPM readings of the delivered pulses) grows; one-to-one keeps it well below."""
+    over = dict(SHORT, ground_motion_atl=1e-13)
+    tasks = make_operation_tasks(["A"], [1], ["none", "one-to-one"], 60.0, profile="", machine_overrides=over,
+                                 sample_s=10.0)
+    by = {r["strategy_name"]: r for r in run_operation_study(tasks, str(tmp_path / "oto"), workers=0)}
+    free, held = (np.array(by[n]["samples"]["orbit_rms_y"]) for n in ("none", "one-to-one"))
+    assert free[-1] > 1.5 * free[0]  # the machine drifts
+    assert np.mean(held[-3:]) < 0.6 * np.mean(free[-3:])
+
+
+@pytest.mark.parametrize("strategies, duration, sample, message", [
+    (["nonsense"], 60.0, 10.0, "unknown strategy 'nonsense'"),
+    (["DW-feedback:1"], 60.0, 10.0, "must be an integer >= 2"),
+    (["DW-feedback:0"], 60.0, 10.0, "must be an integer >= 2"),
+    (["DFS-online:-5"], 60.0, 10.0, "must be an integer >= 2"),
+    (["DW-feedback:2.5"], 60.0, 10.0, "must be an integer"),
+    (["DW-feedback"], 60.0, 10.0, "needs its parameter"),
+    (["periodic-DW:0"], 60.0, 10.0, "period T must be > 0"),
+    (["none:3"], 60.0, 10.0, "takes no parameter"),
+    (["none"], -10.0, 10.0, "duration must be > 0"),
+    (["none"], 0.0, 10.0, "duration must be > 0"),
+    (["none"], 60.0, 0.0, "sample interval must be > 0"),
+])
+def test_bad_input_refused_before_anything_runs(tmp_path, strategies, duration, sample, message):
+    with pytest.raises(ValueError, match=message):
+        make_operation_tasks(["A"], [1], strategies, duration, machine_overrides=SHORT, sample_s=sample)
+    out = tmp_path / "never"
+    rc = cli_main(["operation", "--strategies", ",".join(strategies), "--duration", str(duration),
+                   "--sample", str(sample), "--set", json.dumps(SHORT), "--workers", "0", "--out", str(out)])
+    assert rc == 2 and not out.exists()
+
+
+def test_bad_options_and_machine_refused():
+    with pytest.raises(StrategyError, match="gain must be in"):
+        Strategy.parse("DW-feedback:10", gain=0.0)
+    with pytest.raises(StrategyError, match="unknown strategy option"):
+        Strategy.parse("DW-feedback:10", colour=1)
+    with pytest.raises(ValueError, match="not_a_parameter"):
+        make_operation_tasks(["A"], [1], ["none"], 60.0, machine_overrides={"not_a_parameter": 1.0})
+
+
+def test_strategy_names_round_trip_and_fractions():
+    for text in STRATEGIES + ["one-to-one:20", "periodic-DW:1800"]:
+        assert Strategy.parse(Strategy.parse(text).name) == Strategy.parse(text)
+    assert Strategy.parse("DW-feedback:200").nominal_test_fraction == pytest.approx(1 / 200)
+    assert Strategy.parse("periodic-DW:600").nominal_test_fraction == 0.0
+    t = OperationTask("A", 1, "DW-feedback:10", 60.0)
+    assert t.key != OperationTask("A", 1, "DW-feedback:50", 60.0).key  # the resume key sees the strategy
+    assert t.key != OperationTask("A", 2, "DW-feedback:10", 60.0).key
+
+
+def test_feedback_without_responses_refused_before_a_pulse():
+    m = Machine(load_machine_config("A", **SHORT), seed=1)
+    iface = InProcessMachine(m)
+    with pytest.raises(StrategyError, match="give the responses"):
+        run_strategy(iface, Strategy.parse("DW-feedback:10"), 100)
+    with pytest.raises(StrategyError, match="duration"):
+        run_strategy(iface, Strategy.parse("none"), -1)
+    assert iface.pulses_used() == 0 and m.time == 0.0
