@@ -20,7 +20,7 @@ from clic_vacc.studies.operation import (OperationTask, make_operation_tasks, op
                                          run_operation_study, write_operation_summary)
 
 SHORT = {"final_energy": 20e9}
-STRATEGIES = ["none", "one-to-one", "periodic-DW:20", "DW-feedback:10", "DFS-online:10"]
+STRATEGIES = ["none", "one-to-one", "golden-orbit", "periodic-DW:20", "DW-feedback:10", "DFS-online:10"]
 
 
 def _lines(path):
@@ -29,7 +29,7 @@ def _lines(path):
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(600)  # about 30 s unloaded: 5 runs of 3000 pulses and one static phase
+@pytest.mark.timeout(600)  # about 40 s unloaded: 6 runs of 3000 pulses and one static phase
 def test_every_strategy_runs_reports_and_resumes(tmp_path):
     """The operational profile's noisy site with every operational error, 60 s per strategy."""
     import matplotlib
@@ -85,14 +85,17 @@ def test_every_strategy_runs_reports_and_resumes(tmp_path):
 @pytest.mark.timeout(300)
 def test_one_to_one_holds_the_orbit_of_a_drifting_machine(tmp_path):
     """Ground motion at ATL 1e-13 m^2/(s m) (a test scenario, 1e5 x the quiet site), no other error:
-    the free orbit (BPM readings of the delivered pulses) grows; one-to-one keeps it well below."""
+    the free orbit (BPM readings of the delivered pulses) grows; both orbit feedbacks keep it well below,
+    one-to-one (toward zero) even below the corrected machine's orbit."""
     over = dict(SHORT, ground_motion_atl=1e-13)
-    tasks = make_operation_tasks(["A"], [1], ["none", "one-to-one"], 60.0, profile="", machine_overrides=over,
-                                 sample_s=10.0)
+    tasks = make_operation_tasks(["A"], [1], ["none", "one-to-one", "golden-orbit"], 60.0, profile="",
+                                 machine_overrides=over, sample_s=10.0)
     by = {r["strategy_name"]: r for r in run_operation_study(tasks, str(tmp_path / "oto"), workers=0)}
-    free, held = (np.array(by[n]["samples"]["orbit_rms_y"]) for n in ("none", "one-to-one"))
+    free, zero, golden = (np.array(by[n]["samples"]["orbit_rms_y"]) for n in ("none", "one-to-one", "golden-orbit"))
     assert free[-1] > 1.5 * free[0]  # the machine drifts
-    assert np.mean(held[-3:]) < 0.6 * np.mean(free[-3:])
+    assert np.mean(zero[-3:]) < 0.6 * np.mean(free[-3:])
+    assert np.mean(golden[-3:]) < 0.6 * np.mean(free[-3:])
+    assert np.mean(zero[-3:]) < free[0]  # toward zero: below the corrected machine's readings (its BPM offsets)
 
 
 @pytest.mark.parametrize("strategies, duration, sample, message", [

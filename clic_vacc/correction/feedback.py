@@ -51,13 +51,16 @@ class FeedbackSettings:
     (a step takes every * n_tests * averages pulses; one-to-one: every * averages); gain: fraction of each window's
     solution applied; responses_from: 'measured', 'model' or a callable
     (iface, conditions) -> {BeamCondition: (R_x, R_y)} of full-line matrices [m/rad];
-    max_pulses: stop after this many pulses of the feedback loop (the start-up's not counted)."""
+    max_pulses: stop after this many pulses of the feedback loop (the start-up's not counted);
+    golden: (x, y) nominal readings [m] the trajectory term steers toward (a reference
+    orbit, e.g. the corrected machine's), None: toward zero, as the procedure."""
 
     every: int = 10
     averages: int = 4
     gain: float = 0.3
     responses_from: object = "measured"
     max_pulses: int | None = None
+    golden: object = None
 
     def __post_init__(self):
         if int(self.every) < 2:
@@ -68,6 +71,9 @@ class FeedbackSettings:
             raise ValueError("feedback: gain must be in (0, 1]")
         if not callable(self.responses_from) and self.responses_from not in RESPONSES:
             raise ValueError(f"feedback: responses_from must be one of {RESPONSES} or a callable")
+        if self.golden is not None and (len(self.golden) != 2 or np.ndim(self.golden[0]) != 1
+                                        or np.ndim(self.golden[1]) != 1):
+            raise ValueError("feedback: golden must be (x, y), one reading per BPM each [m]")
 
 
 @dataclass
@@ -173,7 +179,10 @@ def _run(iface, settings, fb, stop, progress) -> FeedbackResult:
                     continue
                 r0 = resp[NOMINAL][0 if plane == "x" else 1][:, corr]
                 u = u0.x if plane == "x" else u0.y
-                blocks = [(r0[bpms], u[bpms], local.weight_abs)]
+                u_abs = u  # the trajectory term's reading: toward the golden orbit if given, else zero
+                if fb.golden is not None:  # the difference terms are unchanged
+                    u_abs = u - np.asarray(fb.golden[0 if plane == "x" else 1], dtype=float)
+                blocks = [(r0[bpms], u_abs[bpms], local.weight_abs)]
                 for c, w_t in terms:
                     rc = resp[c][0 if plane == "x" else 1][:, corr]
                     ut = reads[c].x if plane == "x" else reads[c].y

@@ -15,6 +15,13 @@ reads their names):
   solve of the whole line: it is the procedure's own one-to-one solve, the
   cadence is the same as the DW feedback's (so the two differ only in the
   test beams), and a window's SVD stays small on full A (685 correctors).
+  Toward zero means toward the BPM centres, offsets included: it re-does a
+  one-to-one correction and so undoes what DW bought (as the procedure's
+  one-to-one rows show).
+* ``golden-orbit[:N]``: the same orbit feedback, steering toward a reference
+  orbit (`golden`, the nominal readings of the corrected machine, measured
+  before the run) instead of zero: the orbit feedback of a machine in
+  operation, which keeps the orbit the beam-based alignment established.
 * ``periodic-DW:T``: every T s of machine time a full dedicated DW procedure
   (correction.loop.run_correction, its responses measured anew), nominal
   pulses in between. Every pulse of the procedure is dedicated beam time,
@@ -43,12 +50,14 @@ from .feedback import FeedbackSettings, run_feedback
 from .loop import run_correction
 from .settings import NOMINAL, CorrectionSettings
 
-KINDS = ("none", "one-to-one", "periodic-DW", "DW-feedback", "DFS-online")
+KINDS = ("none", "one-to-one", "golden-orbit", "periodic-DW", "DW-feedback", "DFS-online")
 DFS_ONLINE_DELTA = 1e-3  # per-mille energy change of the test beam (Pfingstner et al. 2017)
 ONE_TO_ONE_PULSES = 50  # nominal pulses averaged per one-to-one step (1 s at 50 Hz)
+ORBIT = ("one-to-one", "golden-orbit")  # the orbit feedbacks (nominal pulses only)
 CHUNK = 500  # nominal pulses per acquisition between corrections (memory only)
 # the name of each kind's parameter (error messages)
-_PARAM = {"one-to-one": "pulses", "periodic-DW": "period_s", "DW-feedback": "every", "DFS-online": "every"}
+_PARAM = {"one-to-one": "pulses", "golden-orbit": "pulses", "periodic-DW": "period_s", "DW-feedback": "every",
+          "DFS-online": "every"}
 
 
 class StrategyError(ValueError):
@@ -74,7 +83,7 @@ class Strategy:
     def __post_init__(self):
         if self.kind not in KINDS:
             raise StrategyError(f"unknown strategy {self.kind!r}; known: {', '.join(KINDS)} "
-                                "(periodic-DW:T [s], DW-feedback:k, DFS-online:k, one-to-one[:N])")
+                                "(periodic-DW:T [s], DW-feedback:k, DFS-online:k, one-to-one[:N], golden-orbit[:N])")
         if self.kind in ("DW-feedback", "DFS-online"):
             if self.every is None or isinstance(self.every, bool) or int(self.every) != self.every or self.every < 2:
                 raise StrategyError(f"{self.kind}: k (a test pulse every k pulses) must be an integer >= 2, "
@@ -82,8 +91,8 @@ class Strategy:
         if self.kind == "periodic-DW":
             if self.period_s is None or not math.isfinite(self.period_s) or self.period_s <= 0:
                 raise StrategyError(f"periodic-DW: the period T must be > 0 s, got {self.period_s!r}")
-        if self.kind == "one-to-one" and (self.pulses is None or int(self.pulses) != self.pulses or self.pulses < 2):
-            raise StrategyError(f"one-to-one: nominal pulses per step must be an integer >= 2, got {self.pulses!r}")
+        if self.kind in ORBIT and (self.pulses is None or int(self.pulses) != self.pulses or self.pulses < 2):
+            raise StrategyError(f"{self.kind}: nominal pulses per step must be an integer >= 2, got {self.pulses!r}")
         if not (isinstance(self.gain, (int, float)) and 0.0 < self.gain <= 1.0):
             raise StrategyError(f"{self.kind}: gain must be in (0, 1], got {self.gain!r}")
         if isinstance(self.averages, bool) or int(self.averages) != self.averages or self.averages < 1:
@@ -103,7 +112,7 @@ class Strategy:
             if sep:
                 raise StrategyError("strategy 'none' takes no parameter")
             return cls(kind, **options)
-        if kind == "one-to-one" and not sep:
+        if kind in ORBIT and not sep:
             return cls(kind, pulses=ONE_TO_ONE_PULSES, **options)
         if not sep or not arg:
             raise StrategyError(f"strategy {kind!r} needs its parameter: {kind}:<{_PARAM[kind]}>")
@@ -115,7 +124,7 @@ class Strategy:
             return cls(kind, period_s=value, **options)
         if not value.is_integer():
             raise StrategyError(f"strategy {kind!r}: {_PARAM[kind]} must be an integer, got {arg!r}")
-        if kind == "one-to-one":
+        if kind in ORBIT:
             return cls(kind, pulses=int(value), **options)
         return cls(kind, every=int(value), **options)
 
@@ -124,8 +133,8 @@ class Strategy:
         """The strategy's name as `parse` reads it (one-to-one without its default N)."""
         if self.kind == "none":
             return "none"
-        if self.kind == "one-to-one":
-            return "one-to-one" if self.pulses == ONE_TO_ONE_PULSES else f"one-to-one:{self.pulses}"
+        if self.kind in ORBIT:
+            return self.kind if self.pulses == ONE_TO_ONE_PULSES else f"{self.kind}:{self.pulses}"
         if self.kind == "periodic-DW":
             return f"periodic-DW:{self.period_s:g}"
         return f"{self.kind}:{self.every}"
@@ -141,7 +150,7 @@ class Strategy:
         dw = dw if dw is not None else CorrectionSettings(method="DW")
         if self.kind in ("periodic-DW", "DW-feedback"):
             return dw
-        if self.kind == "one-to-one":
+        if self.kind in ORBIT:
             return dataclasses.replace(dw, method="one-to-one", schedule=[])
         if self.kind == "DFS-online":
             return dataclasses.replace(dw, method="DFS", delta=DFS_ONLINE_DELTA, schedule=[])
@@ -182,13 +191,14 @@ def _nominal_pulses(iface: MachineInterface, n: int) -> None:
 
 def run_strategy(iface: MachineInterface, strategy: Strategy, duration_pulses: int,
                  responses: dict | None = None, dw: CorrectionSettings | None = None,
-                 run: StrategyRun | None = None,
+                 run: StrategyRun | None = None, golden=None,
                  progress: Callable[[dict], None] | None = None) -> StrategyRun:
     """Run `strategy` for `duration_pulses` pulses of the interface from the machine as it is.
 
     responses: {BeamCondition: (R_x, R_y)} for `strategy.conditions(...)` (the feedbacks;
     KeyError naming the condition if one is missing); dw: the DW settings (default
-    CorrectionSettings(method='DW')); run: the StrategyRun to update (an observer may hold
+    CorrectionSettings(method='DW')); golden: (x, y) reference readings [m] (golden-orbit);
+    run: the StrategyRun to update (an observer may hold
     it). The last feedback step or procedure window may end up to one step after
     `duration_pulses` (a step is never cut); the caller counts only the pulses it wants.
     """
@@ -226,10 +236,12 @@ def run_strategy(iface: MachineInterface, strategy: Strategy, duration_pulses: i
         missing = [c for c in need if c not in responses]
         if missing:
             raise KeyError(f"{strategy.name}: no response given for condition(s) {missing}")
-        if kind == "one-to-one":
+        if kind in ORBIT:
+            if kind == "golden-orbit" and golden is None:
+                raise StrategyError("golden-orbit: give the golden orbit (the corrected machine's readings)")
             fb = FeedbackSettings(every=int(strategy.pulses), averages=1, gain=strategy.gain,
                                   responses_from=lambda _iface, conds: {c: responses[c] for c in conds},
-                                  max_pulses=end - p0)
+                                  max_pulses=end - p0, golden=golden if kind == "golden-orbit" else None)
         else:
             fb = FeedbackSettings(every=int(strategy.every), averages=int(strategy.averages), gain=strategy.gain,
                                   responses_from=lambda _iface, conds: {c: responses[c] for c in conds},
@@ -245,5 +257,5 @@ def run_strategy(iface: MachineInterface, strategy: Strategy, duration_pulses: i
     return run
 
 
-__all__ = ["CHUNK", "DFS_ONLINE_DELTA", "KINDS", "ONE_TO_ONE_PULSES", "Strategy", "StrategyError", "StrategyRun",
+__all__ = ["CHUNK", "DFS_ONLINE_DELTA", "KINDS", "ONE_TO_ONE_PULSES", "ORBIT", "Strategy", "StrategyError", "StrategyRun",
            "run_strategy"]

@@ -17,7 +17,8 @@ options). It runs in two phases:
    moves (linear_model.py: R is offset independent), so a start-up
    measurement inside the run would only add its dedicated pulses and its
    kicked-orbit emittance to the averages. Its pulses are counted apart
-   (`static_pulses`). The phase is cached per machine, seed, static
+   (`static_pulses`). Last, GOLDEN_PULSES nominal pulses are averaged: the
+   golden orbit of the golden-orbit feedback. The phase is cached per machine, seed, static
    parameters, DW settings and version in `<out>/static/` (a file lock: two
    workers never correct the same machine twice), so every strategy of a
    machine starts from the very same corrected state.
@@ -69,7 +70,8 @@ from .study import _ends_with_newline, _execute, _hash, _latest_by, is_failed, l
 
 # the time-dependent parameters the static twin sets to zero
 MOVING_PARAMETERS = ("ground_motion_atl", "quadrupole_vibration_rms", "bpm_offset_drift")
-DEFAULT_STRATEGIES = ("none", "one-to-one", "periodic-DW:600", "DW-feedback:10", "DW-feedback:50",
+GOLDEN_PULSES = 100  # nominal pulses averaged for the golden orbit (the BPM noise / 10)
+DEFAULT_STRATEGIES = ("none", "one-to-one", "golden-orbit", "periodic-DW:600", "DW-feedback:10", "DW-feedback:50",
                       "DW-feedback:200", "DW-feedback:1000", "DFS-online:10")
 SAMPLE_FIELDS = ("t_s", "eps_mean", "eps_last", "eps_set", "orbit_rms_y", "delivered", "tests", "lost")
 
@@ -205,21 +207,25 @@ def _static_phase(task: OperationTask, key: str) -> dict:
     dw_pulses = iface.pulses_used()
     conds = feedback_conditions(iface.layout.bpm_resolution, dw)
     resp = measure_responses(iface, dataclasses.replace(dw, response="measured"), conds)
+    response_pulses = iface.pulses_used() - dw_pulses
+    golden = iface.acquire(GOLDEN_PULSES)
     out, _ = m.track_truth()
     return dict(kicks_x=np.asarray(res.kicks_x, dtype=float), kicks_y=np.asarray(res.kicks_y, dtype=float),
                 emittance_y=float(out.emittance_y[-1]), emittance_x=float(out.emittance_x[-1]),
-                dw_pulses=int(dw_pulses), response_pulses=int(iface.pulses_used() - dw_pulses),
-                responses=resp, wall_s=time.perf_counter() - t0, key=key)
+                dw_pulses=int(dw_pulses), response_pulses=int(response_pulses), golden_pulses=GOLDEN_PULSES,
+                golden_x=np.asarray(golden.x, dtype=float), golden_y=np.asarray(golden.y, dtype=float), responses=resp,
+                wall_s=time.perf_counter() - t0, key=key)
 
 
 def _save_static(path: str, st: dict) -> None:
     conds = list(st["responses"])
     arrays = {f"rx{i}": st["responses"][c][0] for i, c in enumerate(conds)}
     arrays.update({f"ry{i}": st["responses"][c][1] for i, c in enumerate(conds)})
-    meta = {k: v for k, v in st.items() if k not in ("kicks_x", "kicks_y", "responses")}
+    meta = {k: v for k, v in st.items() if k not in ("kicks_x", "kicks_y", "golden_x", "golden_y", "responses")}
     meta["conditions"] = [_condition_key(c) for c in conds]
     tmp = path + ".tmp.npz"
-    np.savez(tmp, kicks_x=st["kicks_x"], kicks_y=st["kicks_y"], meta=np.array(json.dumps(meta)), **arrays)
+    np.savez(tmp, kicks_x=st["kicks_x"], kicks_y=st["kicks_y"], golden_x=st["golden_x"], golden_y=st["golden_y"],
+             meta=np.array(json.dumps(meta)), **arrays)
     os.replace(tmp, path)
 
 
@@ -228,7 +234,8 @@ def _load_static(path: str) -> dict:
         meta = json.loads(str(z["meta"]))
         resp = {BeamCondition(**json.loads(c)): (z[f"rx{i}"].copy(), z[f"ry{i}"].copy())
                 for i, c in enumerate(meta.pop("conditions"))}
-        return dict(meta, kicks_x=z["kicks_x"].copy(), kicks_y=z["kicks_y"].copy(), responses=resp, cached=True)
+        return dict(meta, kicks_x=z["kicks_x"].copy(), kicks_y=z["kicks_y"].copy(), golden_x=z["golden_x"].copy(),
+                    golden_y=z["golden_y"].copy(), responses=resp, cached=True)
 
 
 # ------------------------------------------------------------------ the run
@@ -329,19 +336,23 @@ def run_operation_task(task: OperationTask | dict, cache_dir: str | None = None)
     m.pulse = pulse  # every pulse of the run, whoever asks for it
     error = None
     try:
-        run_strategy(iface, strategy, n, responses=st["responses"], dw=task.dw_settings(), run=run)
+        run_strategy(iface, strategy, n, responses=st["responses"], dw=task.dw_settings(), run=run,
+                     golden=(st["golden_x"], st["golden_y"]))
     except Exception as exc:  # noqa: BLE001 - a diverging run is a result with its error
         error = f"{type(exc).__name__}: {exc}"
     total = obs.delivered + obs.tests + obs.lost
     means = [v for v in obs.samples["eps_mean"] if v is not None]
+    sets = [v for v in obs.samples["eps_set"] if v is not None]
     return dict(_record(task), status="done", error=error, machine_seed=machine_seed(task.machine, task.seed),
                 strategy_name=strategy.name, kind=strategy.kind,
                 static_emittance_y=st["emittance_y"], static_emittance_x=st["emittance_x"],
-                static_pulses=st["dw_pulses"] + st["response_pulses"], static_dw_pulses=st["dw_pulses"],
+                static_pulses=st["dw_pulses"] + st["response_pulses"] + st["golden_pulses"],
+                static_dw_pulses=st["dw_pulses"],
                 static_response_pulses=st["response_pulses"], static_cached=bool(st.get("cached", False)),
                 emittance_y_start=obs.first,
                 emittance_y_mean=obs.sum_eps / obs.delivered if obs.delivered else None,
                 emittance_y_end=means[-1] if means else None,
+                emittance_y_set_mean=float(np.mean(sets)) if sets else None,
                 pulses=total, delivered=obs.delivered, test_pulses=obs.tests, lost_pulses=obs.lost,
                 test_fraction=obs.tests / total if total else None,
                 dedicated_pulses=run.dedicated_pulses, procedures=run.procedures, steps=run.steps,
@@ -402,16 +413,18 @@ def summarize_operation(results: list[dict]) -> list[dict]:
         def arr(k):
             return np.array([np.inf if r[k] is None else r[k] for r in rs], dtype=float)
         mean, end, stat = arr("emittance_y_mean"), arr("emittance_y_end"), arr("static_emittance_y")
+        as_set = arr("emittance_y_set_mean")
         ratio = mean / stat
         rows.append(dict(machine=machine, duration_s=dur, profile=prof, machine_overrides=json.loads(over),
                          settings=json.loads(sett), strategy=name, kind=rs[0]["kind"], n=len(rs),
                          static=float(np.median(stat)), mean=float(np.median(mean)), mean_p90=percentile(mean, 90),
-                         end=float(np.median(end)), end_p90=percentile(end, 90),
+                         end=float(np.median(end)), end_p90=percentile(end, 90), set_mean=float(np.median(as_set)),
                          ratio=float(np.median(ratio)), ratio_p90=percentile(ratio, 90),
                          test_fraction=float(np.mean([r["test_fraction"] or 0.0 for r in rs])),
                          errors=sum(1 for r in rs if r.get("error")),
                          wall_run_s=float(np.median([r["wall_run_s"] for r in rs]))))
-    order = {k: i for i, k in enumerate(("none", "one-to-one", "periodic-DW", "DW-feedback", "DFS-online"))}
+    order = {k: i for i, k in enumerate(("none", "one-to-one", "golden-orbit", "periodic-DW", "DW-feedback",
+                                         "DFS-online"))}
     rows.sort(key=lambda r: (r["machine"], r["duration_s"], r["profile"], order.get(r["kind"], 9), r["test_fraction"]))
     return rows
 
@@ -424,14 +437,16 @@ def write_operation_summary(results: list[dict], out_dir: str) -> list[str]:
         json.dump(rows, fh, indent=1)
     with open(files[1], "w", encoding="utf-8") as fh:
         fh.write("| machine | duration [s] | strategy | n | static optimum | time-averaged (median) | p90 | end (median) "
-                 "| p90 | mean / static (median) | p90 | beam on tests | errors |\n"
-                 "|---|---|---|---|---|---|---|---|---|---|---|---|---|\n")
+                 "| p90 | as set, time-averaged | mean / static (median) | p90 | beam on tests | errors |\n"
+                 "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n")
         for r in rows:
             fh.write(f"| {r['machine']} | {r['duration_s']:g} | {r['strategy']} | {r['n']} | {_e8(r['static'])} "
-                     f"| {_e8(r['mean'])} | {_e8(r['mean_p90'])} | {_e8(r['end'])} | {_e8(r['end_p90'])} "
+                     f"| {_e8(r['mean'])} | {_e8(r['mean_p90'])} | {_e8(r['end'])} | {_e8(r['end_p90'])} | {_e8(r['set_mean'])} "
                      f"| {r['ratio']:.3g} | {r['ratio_p90']:.3g} | {r['test_fraction']:.4f} | {r['errors']} |\n")
-        fh.write("\ngamma eps_y in 1e-8 m rad: truth of the delivered (nominal) pulses; static optimum: the DW-corrected "
-                 "static machine (beam as set).\n")
+        fh.write("\ngamma eps_y in 1e-8 m rad, medians and 90th percentiles over the machines: the truth of the "
+                 "delivered (nominal, jittered) pulses, time-averaged over the run and over its last sample; 'as set': "
+                 "the beam as set without jitter, averaged over the samples; static optimum: the DW-corrected static "
+                 "machine, beam as set.\n")
         failed = [r for r in results if is_failed(r)]
         if failed:
             fh.write(f"\n{len(failed)} failed task(s), not in the table:\n\n")
