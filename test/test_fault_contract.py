@@ -14,7 +14,9 @@ a short linac (machine A to 20 GeV), plus the ROS-free pieces it rests on.
   misalignment_file, log_dir; dw_corrector: a bad setting);
 * linac_sim throttles its rejection logs (the first in full, then counts);
   /rosout likewise, /diagnostics keeps every count;
-* start-up slots are not missed pulses (missed_pulses 0 after a clean start at 50 Hz).
+* start-up slots are not missed pulses (missed_pulses 0 after a clean start at 50 Hz);
+* dw_corrector mode:=feedback keeps the contract: a foreign change exits 5, the machine
+  lost 4, each with the test pattern switched off and the last step's kicks put back.
 """
 from __future__ import annotations
 
@@ -278,6 +280,104 @@ def test_the_machine_lost_and_back_is_cleaned_up(machine):
     finally:
         if stalled:
             os.kill(proc.pid, signal.SIGCONT)
+        reset_machine(machine)
+
+
+# ------------------------------------------------------------------ the same contract in feedback mode
+FEEDBACK = dict(mode="feedback", feedback_every=10, feedback_averages=1, feedback_gain=0.5)
+
+
+def _switch_pattern_off(lis):
+    """A safety net for the module's later tests: the pattern off, whatever the run left."""
+    pub = lis.pubs.get("pattern")
+    if pub is None:
+        pub = lis.pubs["pattern"] = lis.publisher(cv.TOPIC_TEST_PATTERN, String, cv.COMMAND_QOS)
+        lis.wait_subscribers(pub)
+    pub.publish(String(data='{"every": 0}'))
+
+
+def _assert_no_test_pulse_after(lis, nominal):
+    """After the run's end, the pulses a pattern of every 10 would make test pulses (ids that are
+    multiples of 10; the stream may drop frames, so at least 3 of them received) carry no N/10 beam."""
+    n0 = cv.decode_bpm(lis.latest(cv.TOPIC_BPM_Y)).pulse_id
+
+    def slots():
+        got = [f for f in map(cv.decode_bpm, lis.snapshot(cv.TOPIC_BPM_Y)) if f.pulse_id > n0 and f.pulse_id % 10 == 0]
+        return got if len(got) >= 3 else None
+
+    got = lis.wait_for(slots, 30, "3 pattern slots after the run")
+    assert not [f for f in got if f.state.bunch_population < 0.5 * nominal], [f.state for f in got]
+
+
+def _steps(n):
+    def wait(dw, lis):
+        lis.wait_for(lambda: len(lis.snapshot(cv.TOPIC_PROGRESS)) >= n or dw.poll() is not None, 180,
+                     f"{n} feedback steps")
+        assert dw.poll() is None, f"dw_corrector ended early (status {dw.returncode}):\n{dw.log_path.read_text()}"
+    return wait
+
+
+def test_feedback_a_foreign_change_exits_5_with_the_pattern_off(machine):
+    """mode:=feedback, someone else's population request after 3 window steps: exit 5 as in the
+    procedure, the test pattern switched off, the population left (someone else's), the kicks of
+    the last completed step and the rest of the condition put back."""
+    lis, nominal = machine["listener"], machine["nominal_population"]
+    foreign = 1.3 * nominal
+
+    def intrude(dw, lis):
+        _steps(3)(dw, lis)
+        lis.pubs["population"].publish(Float64(data=foreign))
+
+    try:
+        out = run_corrector(machine, FEEDBACK, during=intrude)
+        log, s = out["log"], out["summary"]
+        assert out["rc"] == 5, log[-4000:]
+        assert s["status"] == "foreign_change" and s["foreign_change"] == "condition changed", s.get("error")
+        assert s["mode"] == "feedback" and s.get("test_pattern") == "off", s
+        assert all(p["mode"] == "feedback" for p in out["progress"]) and len(out["progress"]) >= 3
+        left, done = _settings(s, "left"), _settings(s, "restored") | _settings(s, "unchanged")
+        assert set(left) == {"bunch_population"}, left
+        assert set(done) == {"kicks_x", "kicks_y", "energy_offset", "energy_offset_mode", "quad_scaling"}, done
+        assert "restore_error" not in s, s["restore_error"]
+        _assert_kicks_of_last_step(out, lis)
+        _assert_no_test_pulse_after(lis, nominal)
+    finally:
+        _switch_pattern_off(lis)
+        reset_machine(machine)
+
+
+def test_feedback_the_machine_lost_exits_4_with_the_pattern_off(machine):
+    """mode:=feedback, the machine stalls (SIGSTOP) longer than timeout_s after 3 steps: exit 4
+    (machine_lost); it answers again (SIGCONT) within the clean-up's wait, so the pattern is
+    switched off and the last completed step's kicks and the nominal condition are put back."""
+    lis, proc, nominal = machine["listener"], machine["proc"], machine["nominal_population"]
+    stalled = {}
+
+    def stall(dw, lis):
+        _steps(3)(dw, lis)
+        n0 = len(lis.snapshot(cv.TOPIC_DIAGNOSTICS))
+        os.kill(proc.pid, signal.SIGSTOP)
+        stalled["on"] = True
+        try:
+            lis.wait_for(lambda: any("machine lost" in st.message for a in lis.snapshot(cv.TOPIC_DIAGNOSTICS)[n0:]
+                                     for st in a.status), 30, "the corrector's machine-lost report")
+        finally:
+            os.kill(proc.pid, signal.SIGCONT)
+
+    try:
+        out = run_corrector(machine, dict(FEEDBACK, timeout_s=4.0), during=stall)
+        s = out["summary"]
+        assert out["rc"] == 4 and s["status"] == "machine_lost", out["log"][-4000:]
+        assert s["mode"] == "feedback" and s.get("test_pattern") == "off", s
+        assert not s["left"] and "restore_error" not in s, s
+        st = _state(lis)
+        assert (st.bunch_population, st.energy_offset, st.quad_scale_f, st.quad_scale_d) == (nominal, 0.0, 1.0, 1.0), st
+        _assert_kicks_of_last_step(out, lis)
+        _assert_no_test_pulse_after(lis, nominal)
+    finally:
+        if stalled:
+            os.kill(proc.pid, signal.SIGCONT)
+        _switch_pattern_off(lis)
         reset_machine(machine)
 
 
