@@ -129,6 +129,22 @@ def test_bad_options_and_machine_refused():
         make_operation_tasks(["A"], [1], ["none"], 60.0, machine_overrides={"not_a_parameter": 1.0})
 
 
+def test_the_key_sees_what_a_strategy_runs(monkeypatch):
+    """Editing what a strategy runs (its correction settings) reruns its tasks, as editing a recipe does."""
+    import dataclasses
+
+    from clic_vacc.correction import strategies
+
+    t = OperationTask("A", 1, "DFS-online:10", 60.0)
+    before = t.key
+    dfs = Strategy.parse("DFS-online:10").correction_settings()
+    assert (dfs.method, dfs.delta, dfs.difference_weights) == ("DFS", 1e-3, "bpm")
+    original = strategies.Strategy.correction_settings
+    monkeypatch.setattr(strategies.Strategy, "correction_settings",
+                        lambda self, dw=None: dataclasses.replace(original(self, dw), weight_diff=7.0))
+    assert t.key != before
+
+
 def test_strategy_names_round_trip_and_fractions():
     for text in STRATEGIES + ["one-to-one:20", "periodic-DW:1800"]:
         assert Strategy.parse(Strategy.parse(text).name) == Strategy.parse(text)

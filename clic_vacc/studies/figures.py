@@ -189,10 +189,11 @@ def emittance_vs_test_fraction(results_by_strategy: dict[str, list[dict]], ax=No
     percentile over machines) against the fraction of the beam spent on tests [1] (symlog: the
     strategies without tests at 0), one point per strategy; the median static optimum dotted."""
     ax = _axes(ax)
-    static = []
+    static, fractions = [], [1e-3]
     for name, rs in results_by_strategy.items():
         y = np.array([np.inf if r["emittance_y_mean"] is None else r["emittance_y_mean"] for r in rs])
         f = float(np.mean([r["test_fraction"] or 0.0 for r in rs]))
+        fractions.append(f)
         med = float(np.median(y))
         lo, hi = (float(np.percentile(y, q)) if np.all(np.isfinite(y)) else np.nan for q in (10, 90))
         ax.errorbar([f], [med], yerr=[[med - lo], [hi - med]] if np.isfinite(lo) else None, fmt="o", ms=5,
@@ -202,6 +203,6 @@ def emittance_vs_test_fraction(results_by_strategy: dict[str, list[dict]], ax=No
         ax.axhline(float(np.median(static)), color="k", ls=":", lw=1.0, label="static optimum (median)")
     ax.set_yscale("log")
     ax.set_xscale("symlog", linthresh=1e-4)
-    ax.set_xlim(left=-1e-5)
+    ax.set_xlim(-1e-5, 2.0 * max(fractions))  # the largest fraction inside the frame
     return _finish(ax, "fraction of the beam spent on tests", r"time-averaged $\gamma\epsilon_y$ [m rad]", title,
                    legend=7)

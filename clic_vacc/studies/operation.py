@@ -100,8 +100,12 @@ class OperationTask:
 
     @property
     def key(self) -> str:
-        """Resume key: the task's fields, the strategy, the resolved machine parameters, the version."""
-        return _hash(dict(task=dataclasses.asdict(self), strategy=dataclasses.asdict(self.parsed()),
+        """Resume key: the task's fields, the strategy and the correction settings it runs, the resolved
+        machine parameters, the version."""
+        strategy = self.parsed()
+        runs = strategy.correction_settings(self.dw_settings())  # what it runs, so an edited strategy reruns
+        return _hash(dict(task=dataclasses.asdict(self), strategy=dataclasses.asdict(strategy),
+                          correction=None if runs is None else dataclasses.asdict(runs),
                           machine=machine_parameters(self.machine, self.overrides()), version=__version__))
 
     def parsed(self) -> Strategy:
