@@ -163,3 +163,20 @@ def test_feedback_without_responses_refused_before_a_pulse():
     with pytest.raises(StrategyError, match="duration"):
         run_strategy(iface, Strategy.parse("none"), -1)
     assert iface.pulses_used() == 0 and m.time == 0.0
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_dask_workers_share_the_static_phase(tmp_path):
+    """The Dask path (one worker process): the results come back keyed, the static phase is computed
+    once and read by the second task, a rerun does nothing."""
+    tasks = make_operation_tasks(["A"], [1], ["none", "DW-feedback:10"], 5.0, profile="", machine_overrides=SHORT,
+                                 sample_s=1.0)
+    out = str(tmp_path / "dask")
+    results = run_operation_study(tasks, out, workers=1, progress_bar=False)
+    assert sorted(r["key"] for r in results) == sorted(t.key for t in tasks)
+    assert all(r["status"] == "done" and r["pulses"] == 250 for r in results), results
+    assert sorted(r["static_cached"] for r in results) == [False, True]
+    n = len(_lines(os.path.join(out, "results.jsonl")))
+    run_operation_study(tasks, out, workers=1, progress_bar=False)
+    assert len(_lines(os.path.join(out, "results.jsonl"))) == n == 2
