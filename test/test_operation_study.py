@@ -13,6 +13,7 @@ import pytest
 
 from clic_vacc.cli import main as cli_main
 from clic_vacc.control.in_process import InProcessMachine
+from clic_vacc.correction.settings import CorrectionSettings
 from clic_vacc.correction.strategies import Strategy, StrategyError, run_strategy
 from clic_vacc.engine.config import load_machine_config
 from clic_vacc.engine.machine import Machine
@@ -138,7 +139,7 @@ def test_the_key_sees_what_a_strategy_runs(monkeypatch):
     t = OperationTask("A", 1, "DFS-online:10", 60.0)
     before = t.key
     dfs = Strategy.parse("DFS-online:10").correction_settings()
-    assert (dfs.method, dfs.delta, dfs.difference_weights) == ("DFS", 1e-3, "bpm")
+    assert (dfs.method, dfs.delta, dfs.weight_diff) == ("DFS", 1e-3, CorrectionSettings().weight_diff)
     original = strategies.Strategy.correction_settings
     monkeypatch.setattr(strategies.Strategy, "correction_settings",
                         lambda self, dw=None: dataclasses.replace(original(self, dw), weight_diff=7.0))

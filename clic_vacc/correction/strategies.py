@@ -32,9 +32,8 @@ reads their names):
 * ``DFS-online:k``: the same feedback with the DFS method and a per-mille
   energy test beam (p0 + 1e-3, nominal charge), the test beam of the on-line
   DFS of Pfingstner, Adli, Schulte, PRAB 20, 011006 (2017); a test pulse every k.
-  Its difference term is weighted by its inverse noise variance
-  (`difference_weights='bpm'`), not by the procedure's fixed 100, which was
-  chosen for a 1 % test beam (docs/operation.md, the pilot).
+  Its weights are the procedure's, as for every strategy (the pilot in
+  docs/operation.md shows what they and the inverse-noise-variance weights do).
 
 The feedbacks take their responses from `responses` ({BeamCondition: (R_x, R_y)}
 full-line matrices [m/rad]), which the caller measures outside the run (the
@@ -156,10 +155,10 @@ class Strategy:
         if self.kind in ORBIT:
             return dataclasses.replace(dw, method="one-to-one", schedule=[])
         if self.kind == "DFS-online":
-            # the difference term weighted by its inverse noise variance ('bpm', settings.bpm_weight): the
-            # procedure's fixed 100 was chosen for a 1 % test beam; at 1e-3 the dispersion signal is 10 x
-            # smaller and that weight leaves the term 100 x weaker, so the feedback steers one-to-one
-            return dataclasses.replace(dw, method="DFS", delta=DFS_ONLINE_DELTA, difference_weights="bpm", schedule=[])
+            # the procedure's weights, as every strategy (docs/operation.md, the pilot: with the weight 100
+            # chosen for a 1 % beam it steers nearly one-to-one; with the inverse-noise-variance weights
+            # it follows the noise of the per-mille difference and the emittance grows)
+            return dataclasses.replace(dw, method="DFS", delta=DFS_ONLINE_DELTA, schedule=[])
         return None
 
     def conditions(self, bpm_resolution: float, dw: CorrectionSettings | None = None) -> list:
