@@ -21,6 +21,10 @@ the machine interface (so it runs in-process and over ROS):
    apply `gain` times the kick change; the next step takes the next window,
    cycling along the line.
 
+With method 'one-to-one' (no test beam) no pattern is set: every step
+averages every * averages nominal pulses and steers the nominal readings
+toward zero (orbit feedback).
+
 On stop the pattern is switched off and every applied kick is known
 (FeedbackResult); the interface's faults (foreign change, machine lost)
 propagate unchanged, as from the procedure.
@@ -44,16 +48,19 @@ RESPONSES = ("measured", "model")
 @dataclass
 class FeedbackSettings:
     """every: a test pulse every `every` pulses; averages: pattern cycles averaged per step
-    (a step takes every * n_tests * averages pulses); gain: fraction of each window's
+    (a step takes every * n_tests * averages pulses; one-to-one: every * averages); gain: fraction of each window's
     solution applied; responses_from: 'measured', 'model' or a callable
     (iface, conditions) -> {BeamCondition: (R_x, R_y)} of full-line matrices [m/rad];
-    max_pulses: stop after this many pulses of the feedback loop (the start-up's not counted)."""
+    max_pulses: stop after this many pulses of the feedback loop (the start-up's not counted);
+    golden: (x, y) nominal readings [m] the trajectory term steers toward (a reference
+    orbit, e.g. the corrected machine's), None: toward zero, as the procedure."""
 
     every: int = 10
     averages: int = 4
     gain: float = 0.3
     responses_from: object = "measured"
     max_pulses: int | None = None
+    golden: object = None
 
     def __post_init__(self):
         if int(self.every) < 2:
@@ -64,6 +71,9 @@ class FeedbackSettings:
             raise ValueError("feedback: gain must be in (0, 1]")
         if not callable(self.responses_from) and self.responses_from not in RESPONSES:
             raise ValueError(f"feedback: responses_from must be one of {RESPONSES} or a callable")
+        if self.golden is not None and (len(self.golden) != 2 or np.ndim(self.golden[0]) != 1
+                                        or np.ndim(self.golden[1]) != 1):
+            raise ValueError("feedback: golden must be (x, y), one reading per BPM each [m]")
 
 
 @dataclass
@@ -124,7 +134,7 @@ def run_feedback(iface: MachineInterface, settings: CorrectionSettings, fb: Feed
 def _run(iface, settings, fb, stop, progress) -> FeedbackResult:
     lay = iface.layout
     terms = test_beams(settings, lay.bpm_resolution)
-    if not terms:
+    if not terms and settings.method != "one-to-one":
         raise ValueError(f"feedback: method {settings.method!r} has no test beam to interleave")
     conds = [NOMINAL] + [c for c, _ in terms]
     p0 = iface.pulses_used()
@@ -136,11 +146,12 @@ def _run(iface, settings, fb, stop, progress) -> FeedbackResult:
     response_pulses = iface.pulses_used() - p0
     kx, ky = (np.asarray(v, dtype=float).copy() for v in iface.correctors())
     result = FeedbackResult(kx, ky, response_pulses=response_pulses)
-    iface.set_test_pattern(pattern_of(fb.every, [c for c, _ in terms]))
+    if terms:  # one-to-one reads the nominal pulses only: no pattern
+        iface.set_test_pattern(pattern_of(fb.every, [c for c, _ in terms]))
     p_loop = iface.pulses_used()  # max_pulses counts the feedback's own pulses, after the start-up
     wins = windows_for(lay, settings)
     limit = lay.corrector_limit
-    span = int(fb.every) * len(terms) * int(fb.averages)
+    span = int(fb.every) * max(len(terms), 1) * int(fb.averages)
     nominal_pop = lay.nominal_population
     step = 0
     ok = False
@@ -168,7 +179,10 @@ def _run(iface, settings, fb, stop, progress) -> FeedbackResult:
                     continue
                 r0 = resp[NOMINAL][0 if plane == "x" else 1][:, corr]
                 u = u0.x if plane == "x" else u0.y
-                blocks = [(r0[bpms], u[bpms], local.weight_abs)]
+                u_abs = u  # the trajectory term's reading: toward the golden orbit if given, else zero
+                if fb.golden is not None:  # the difference terms are unchanged
+                    u_abs = u - np.asarray(fb.golden[0 if plane == "x" else 1], dtype=float)
+                blocks = [(r0[bpms], u_abs[bpms], local.weight_abs)]
                 for c, w_t in terms:
                     rc = resp[c][0 if plane == "x" else 1][:, corr]
                     ut = reads[c].x if plane == "x" else reads[c].y
@@ -195,7 +209,8 @@ def _run(iface, settings, fb, stop, progress) -> FeedbackResult:
         ok = True
     finally:
         try:
-            iface.set_test_pattern(TestPattern())  # the test pulses stop with the feedback
+            if terms:
+                iface.set_test_pattern(TestPattern())  # the test pulses stop with the feedback
         except Exception:
             if ok:  # after a fault the fault is the news, not this
                 raise
