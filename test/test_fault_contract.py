@@ -249,16 +249,12 @@ def test_sigterm_puts_back_the_condition_found_at_start(machine):
         reset_machine(machine)
 
 
-def test_the_machine_lost_and_back_is_cleaned_up(machine):
-    """The machine stalls (SIGSTOP) for longer than timeout_s: exit 4
-    (machine_lost); it answers again (SIGCONT) within the clean-up's wait,
-    so the kicks of the last completed iteration and the condition found at
-    start are put back."""
-    lis, proc = machine["listener"], machine["proc"]
-    stalled = {}
-
+def _stall_until_lost(proc, wait_first, stalled):
+    """A `during` for run_corrector: after wait_first(dw, lis), stop the machine (SIGSTOP)
+    until the corrector reports it lost, then let it run again (SIGCONT); `stalled` records
+    that a stop happened, so the caller's clean-up can resume it whatever failed."""
     def stall(dw, lis):
-        first_progress(dw, lis)
+        wait_first(dw, lis)
         n0 = len(lis.snapshot(cv.TOPIC_DIAGNOSTICS))
         os.kill(proc.pid, signal.SIGSTOP)
         stalled["on"] = True
@@ -267,6 +263,17 @@ def test_the_machine_lost_and_back_is_cleaned_up(machine):
                                      for st in a.status), 30, "the corrector's machine-lost report")
         finally:
             os.kill(proc.pid, signal.SIGCONT)
+    return stall
+
+
+def test_the_machine_lost_and_back_is_cleaned_up(machine):
+    """The machine stalls (SIGSTOP) for longer than timeout_s: exit 4
+    (machine_lost); it answers again (SIGCONT) within the clean-up's wait,
+    so the kicks of the last completed iteration and the condition found at
+    start are put back."""
+    lis, proc = machine["listener"], machine["proc"]
+    stalled = {}
+    stall = _stall_until_lost(proc, first_progress, stalled)
 
     try:
         out = run_corrector(machine, dict(timeout_s=4.0), during=stall)
@@ -352,17 +359,7 @@ def test_feedback_the_machine_lost_exits_4_with_the_pattern_off(machine):
     switched off and the last completed step's kicks and the nominal condition are put back."""
     lis, proc, nominal = machine["listener"], machine["proc"], machine["nominal_population"]
     stalled = {}
-
-    def stall(dw, lis):
-        _steps(3)(dw, lis)
-        n0 = len(lis.snapshot(cv.TOPIC_DIAGNOSTICS))
-        os.kill(proc.pid, signal.SIGSTOP)
-        stalled["on"] = True
-        try:
-            lis.wait_for(lambda: any("machine lost" in st.message for a in lis.snapshot(cv.TOPIC_DIAGNOSTICS)[n0:]
-                                     for st in a.status), 30, "the corrector's machine-lost report")
-        finally:
-            os.kill(proc.pid, signal.SIGCONT)
+    stall = _stall_until_lost(proc, _steps(3), stalled)
 
     try:
         out = run_corrector(machine, dict(FEEDBACK, timeout_s=4.0), during=stall)

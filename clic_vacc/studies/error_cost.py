@@ -24,6 +24,7 @@ several or an unknown one is listed as unplaced) and writes
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import math
 import os
@@ -32,8 +33,8 @@ import sys
 import numpy as np
 
 from .seed_facts import keeps_beam
-from .study import latest_per_task, load_results
-from .tables import percentile
+from .study import latest_per_task, load_results, study_dirs
+from .tables import _e8, percentile
 
 # error name -> (machine-file keys it sets to the same level, axis label, the operational
 # profile's level: clic_vacc/machines/profiles/operational.yaml, docs/operation.md)
@@ -82,14 +83,9 @@ def collect(roots: list[str]) -> tuple[list[dict], list[str]]:
     notes: records that could not be placed, and failed tasks.
     """
     records, notes = [], []
-    for root in roots:
-        if not os.path.isdir(root):
-            notes.append(f"{root}: no such directory")
-            continue
-        for dirpath, dirnames, files in os.walk(root):
-            dirnames.sort()
-            if "results.jsonl" in files:
-                records += latest_per_task(load_results(os.path.join(dirpath, "results.jsonl")))
+    for dirpath, files in study_dirs(roots, notes):
+        if "results.jsonl" in files:
+            records += latest_per_task(load_results(os.path.join(dirpath, "results.jsonl")))
     groups: dict[tuple, list[dict]] = {}
     for r in records:
         if r.get("status") != "done":
@@ -127,16 +123,22 @@ def collect(roots: list[str]) -> tuple[list[dict], list[str]]:
 PROFILES = ("operational", "operational:noisy")  # the named profiles a record's overrides may equal
 
 
-def _profile_of(machine_overrides: dict) -> str | None:
-    """The named profile (`PROFILES`) a record's machine overrides are exactly, or None."""
+@functools.lru_cache(maxsize=None)
+def _profile_overrides(name: str) -> tuple:
+    """A named profile's overrides as sorted (key, value) pairs, read once per process."""
     from ..engine.profiles import load_profile
 
+    base, _, variant = name.partition(":")
+    return tuple(sorted((k, float(v)) for k, v in load_profile(base, variant or None).items()))
+
+
+def _profile_of(machine_overrides: dict) -> str | None:
+    """The named profile (`PROFILES`) a record's machine overrides are exactly, or None."""
     if not machine_overrides:
         return None
+    mine = tuple(sorted((k, float(v)) for k, v in machine_overrides.items()))
     for name in PROFILES:
-        base, _, variant = name.partition(":")
-        if {k: float(v) for k, v in load_profile(base, variant or None).items()} == \
-                {k: float(v) for k, v in machine_overrides.items()}:
+        if _profile_overrides(name) == mine:
             return name
     return None
 
@@ -164,10 +166,6 @@ def crossing(levels: list[float], medians: list[float], target: float = SEED_DW)
             t = (math.log(target) - math.log(m0)) / (math.log(m1) - math.log(m0))
             return "at", float(math.exp(math.log(l0) + t * (math.log(l1) - math.log(l0))))
     return "never", None
-
-
-def _e8(v: float) -> str:
-    return "lost" if not math.isfinite(v) else f"{v / 1e-8:.3g}"
 
 
 def table(rows: list[dict]) -> str:

@@ -66,7 +66,7 @@ from ..engine.ground_motion import PULSE_RATE
 from ..engine.machine import Machine
 from ..engine.test_pattern import is_nominal
 from .study import _ends_with_newline, _execute, _hash, _latest_by, is_failed, load_results, machine_parameters, \
-    machine_seed
+    machine_seed, write_failed
 
 # the time-dependent parameters the static twin sets to zero
 MOVING_PARAMETERS = ("ground_motion_atl", "quadrupole_vibration_rms", "bpm_offset_drift")
@@ -451,11 +451,7 @@ def write_operation_summary(results: list[dict], out_dir: str) -> list[str]:
                  "delivered (nominal, jittered) pulses, time-averaged over the run and over its last sample; 'as set': "
                  "the beam as set without jitter, averaged over the samples; static optimum: the DW-corrected static "
                  "machine, beam as set.\n")
-        failed = [r for r in results if is_failed(r)]
-        if failed:
-            fh.write(f"\n{len(failed)} failed task(s), not in the table:\n\n")
-            for r in failed:
-                fh.write(f"- {r['machine']} {r['strategy']} seed {r['seed']} (key {r['key']}): {r['error']}\n")
+        write_failed(fh, results, "strategy")
     return files
 
 

@@ -227,6 +227,18 @@ def load_results(path: str) -> list[dict]:
     return out
 
 
+def study_dirs(roots: list[str], notes: list[str]):
+    """(dirpath, files) of every directory under the roots, in sorted order; a root that is
+    not a directory is noted in `notes` and skipped."""
+    for root in roots:
+        if not os.path.isdir(root):
+            notes.append(f"{root}: no such directory")
+            continue
+        for dirpath, dirnames, files in os.walk(root):
+            dirnames.sort()
+            yield dirpath, files
+
+
 def latest_per_task(results: list[dict]) -> list[dict]:
     """One record per task (machine, recipe, seed, resolution, overrides), the last
     completed one in file order (else the last failure). A study resumed under a new
@@ -364,12 +376,18 @@ def write_summary(results: list[dict], out_dir: str) -> list[str]:
             fh.write(f"| {r['machine']} | {r['recipe']} | {r['bpm_resolution'] * 1e6:g} | {ov} | {r['n']} "
                      f"| {_e8(r['median'])} | {_e8(r['p10'])} | {_e8(r['p90'])} | {r['lost']} "
                      f"| {r['windows']:.0f} | {r['pulses']:.0f} |\n")
-        failed = [r for r in results if is_failed(r)]
-        if failed:
-            fh.write(f"\n{len(failed)} failed task(s), not in the table:\n\n")
-            for r in failed:
-                fh.write(f"- {r['machine']} {r['recipe']} seed {r['seed']} (key {r['key']}): {r['error']}\n")
+        write_failed(fh, results, "recipe")
     return files
+
+
+def write_failed(fh, results: list[dict], what: str) -> None:
+    """The failed tasks of `results` as a markdown list after a summary table, each named by
+    machine, its `what` field (recipe, strategy), seed and key; nothing when none failed."""
+    failed = [r for r in results if is_failed(r)]
+    if failed:
+        fh.write(f"\n{len(failed)} failed task(s), not in the table:\n\n")
+        for r in failed:
+            fh.write(f"- {r['machine']} {r[what]} seed {r['seed']} (key {r['key']}): {r['error']}\n")
 
 
 def _e8(v):

@@ -111,33 +111,30 @@ def collect(roots: list[str]) -> tuple[list[dict], list[dict], list[str]]:
     recipe, results: how many distinct machines so far). notes: what
     looked wrong (an iris the sources disagree on, an unreadable summary).
     """
+    from .study import study_dirs
+
     rows, partial, notes = [], [], []
-    for root in roots:
-        if not os.path.isdir(root):
-            notes.append(f"{root}: no such directory")
-            continue
-        for dirpath, dirnames, files in os.walk(root):
-            dirnames.sort()
-            if "summary.json" in files:
-                try:
-                    with open(os.path.join(dirpath, "summary.json"), "r", encoding="utf-8") as fh:
-                        summary = json.load(fh)
-                except (OSError, json.JSONDecodeError) as exc:
-                    notes.append(f"{dirpath}/summary.json: unreadable ({exc})")
-                    continue
-                records = _read_results(os.path.join(dirpath, "results.jsonl"))
-                for s in summary:
-                    rows.append(_row(s, records, dirpath, notes))
-            elif "results.jsonl" in files:
-                records = _read_results(os.path.join(dirpath, "results.jsonl"))
-                done = [r for r in records if r.get("status") == "done"]
-                first = (done or records or [{}])[0]
-                machine = first.get("machine", "?")
-                recipe = first.get("recipe", os.path.basename(dirpath))
-                irises = _override_iris(records)
-                iris = (min(irises) if irises else None) or _iris_from_path(dirpath) or _default_iris(machine)
-                partial.append(dict(machine=machine, iris=iris, recipe=recipe, path=dirpath,
-                                    results=len({r.get("seed") for r in done})))
+    for dirpath, files in study_dirs(roots, notes):
+        if "summary.json" in files:
+            try:
+                with open(os.path.join(dirpath, "summary.json"), "r", encoding="utf-8") as fh:
+                    summary = json.load(fh)
+            except (OSError, json.JSONDecodeError) as exc:
+                notes.append(f"{dirpath}/summary.json: unreadable ({exc})")
+                continue
+            records = _read_results(os.path.join(dirpath, "results.jsonl"))
+            for s in summary:
+                rows.append(_row(s, records, dirpath, notes))
+        elif "results.jsonl" in files:
+            records = _read_results(os.path.join(dirpath, "results.jsonl"))
+            done = [r for r in records if r.get("status") == "done"]
+            first = (done or records or [{}])[0]
+            machine = first.get("machine", "?")
+            recipe = first.get("recipe", os.path.basename(dirpath))
+            irises = _override_iris(records)
+            iris = (min(irises) if irises else None) or _iris_from_path(dirpath) or _default_iris(machine)
+            partial.append(dict(machine=machine, iris=iris, recipe=recipe, path=dirpath,
+                                results=len({r.get("seed") for r in done})))
     return rows, partial, notes
 
 
