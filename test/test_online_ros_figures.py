@@ -1,0 +1,61 @@
+"""The comparison of bench/online_ros.py (ROS against in-process feedback): window figures and the z score."""
+import importlib.util
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+_PATH = Path(__file__).resolve().parent.parent / "bench" / "online_ros.py"
+
+
+@pytest.fixture(scope="module")
+def bench():
+    spec = importlib.util.spec_from_file_location("online_ros_bench", _PATH)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_window_figures_average_delivered_pulses_of_the_window_only(bench):
+    # pulses 1..30; every 10th a test pulse with a large eps; the window is 11..30
+    ids = np.arange(1, 31)
+    nominal = ids % 10 != 0
+    eps = np.where(nominal, ids * 1e-9, 1.0)
+    f = bench.window_figures(ids, nominal, eps, first_pulse=11, n_pulses=20, end_pulses=5)
+    delivered = [i for i in range(11, 31) if i % 10]
+    assert f["mean"] == pytest.approx(np.mean(delivered) * 1e-9)
+    assert f["end"] == pytest.approx(np.mean([26, 27, 28, 29]) * 1e-9)  # 30 is a test pulse
+    assert (f["delivered"], f["tests"], f["lost"], f["missing"]) == (18, 2, 0, 0)
+    assert f["test_fraction"] == pytest.approx(0.1)
+
+
+def test_window_figures_count_missing_and_lost_pulses(bench):
+    ids = np.array([5, 6, 8, 9, 12])  # 7 never recorded, 12 outside the window 5..9
+    nominal = np.array([True, True, True, False, True])
+    eps = np.array([1.0, math.nan, 3.0, 100.0, 50.0])
+    f = bench.window_figures(ids, nominal, eps, first_pulse=5, n_pulses=5, end_pulses=2)
+    assert f["mean"] == pytest.approx(2.0)  # pulses 5 and 8; 6 lost, 9 a test pulse
+    assert f["end"] == pytest.approx(3.0)  # the last two ids, 8 and 9: only 8 delivered
+    assert (f["delivered"], f["tests"], f["lost"], f["missing"]) == (3, 1, 1, 1)
+    assert f["test_fraction"] == pytest.approx(1 / 4)
+
+
+def test_window_figures_refuse_bad_input(bench):
+    with pytest.raises(ValueError, match="end_pulses"):
+        bench.window_figures([1], [True], [1.0], 1, 5, 6)
+    with pytest.raises(ValueError, match="twice"):
+        bench.window_figures([1, 1], [True, True], [1.0, 1.0], 1, 5, 1)
+    with pytest.raises(ValueError, match="one entry"):
+        bench.window_figures([1, 2], [True], [1.0], 1, 5, 1)
+
+
+def test_agreement_is_the_distance_in_sample_standard_deviations(bench):
+    mean, spread, z = bench.agreement(13.0, [9.0, 10.0, 11.0])
+    assert (mean, spread) == (pytest.approx(10.0), pytest.approx(1.0))
+    assert z == pytest.approx(3.0)
+    assert bench.agreement(7.0, [9.0, 10.0, 11.0])[2] == pytest.approx(-3.0)
+    with pytest.raises(ValueError, match="spread"):
+        bench.agreement(1.0, [2.0, 2.0])
+    with pytest.raises(ValueError, match=">= 2"):
+        bench.agreement(1.0, [2.0])
