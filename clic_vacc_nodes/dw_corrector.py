@@ -441,6 +441,9 @@ class DwCorrector:
                            pulses_discarded=self.iface.discarded, pulses_missed=missed, missed_pulse_rate=rate,
                            foreign_rejections=self.iface.foreign_rejections,
                            foreign_rejected_requests=list(self.iface.requests.foreign_rejection_log))
+            if summary["mode"] == "feedback":  # a feedback ends by a stop, which raises out of run_feedback
+                summary.setdefault("beam", self.iface.beam_account())
+                summary.setdefault("steps", len(self.windows))
             self.info(f"{status}: {self._counts()}")
         windows = getattr(result, "windows", self.windows) if result is not None else self.windows
         summary.update(windows=windows, n_windows=len({w["window"] for w in windows}))

@@ -72,6 +72,8 @@ def test_feedback_over_ros(tmp_path):
         assert dw.returncode == 130, log[-4000:]
         assert summary["status"] == "stopped" and summary["mode"] == "feedback", summary
         assert summary.get("test_pattern") == "off", summary
+        # the summary's beam account and step count, also after the stop that ends every feedback
+        assert summary["steps"] >= STEPS and summary["beam"]["test_fraction"] == pytest.approx(0.1, abs=0.02), summary
         progress = [json.loads(m.data) for m in lis.snapshot(cv.TOPIC_PROGRESS)]
         beam = progress[-1]["beam"]
         assert beam["test_fraction"] == pytest.approx(0.1, abs=0.02), beam
