@@ -25,7 +25,8 @@ the same settings, one run per BPM-noise seed (``--runs``, seeds 1001, ...;
 jitter, ground motion and static errors come from the machine seed and are
 the same in every run), plus a *twin* run with the ROS machine's own noise
 stream. The machine time is pulse id / 50 s on both sides and every pulse
-draws its jitter, ground motion and BPM noise by pulse id, so the in-process
+draws its jitter, ground motion and BPM noise in turn (so by pulse id when
+every id is pulsed, as on both sides here), so the in-process
 runs idle (nominal pulses under the start kicks) until the pulse at which
 the ROS machine applied the test pattern: both windows then cover the same
 pulse ids, the same moving machine and the same jitter. What differs is the
