@@ -67,6 +67,10 @@ class Machine(MachineSettings):
         moving_base.refresh_schedule, within its stated error bound) or
         'exact' (the base re-tracked before every pulse: exact to rounding,
         one track per pulse; the cheap choice for a short linac).
+    longitudinal_jitter: how pulses with bunch-population or energy jitter
+        are made: 'tracked' (default: each at its own condition, exact) or
+        'derivative' (the linear model plus derivative terms refreshed on a
+        measured-staleness schedule, jitter_model.py: for long operation runs).
 
     """
 
@@ -74,7 +78,7 @@ class Machine(MachineSettings):
                  misalignment: Misalignment | str | None = None,
                  noise_seed: int | None = None, bpm_resolution: float | None = None,
                  background_builds: bool = False, ground_seed: int | None = None,
-                 moving_base: str = "bounded"):
+                 moving_base: str = "bounded", longitudinal_jitter: str = "tracked"):
         self.cfg = load_machine_config(cfg) if isinstance(cfg, str) else cfg
         self.bunch, self.lattice = design_line(self.cfg)
         lat = self.lattice
@@ -102,7 +106,8 @@ class Machine(MachineSettings):
         self.tests = TestPulses(self.cfg.bunch_population, self.tracker.rf_scale)  # test pattern, beam account
         # the pulse paths, static or moving (ground motion, ground_motion.py), without the BPM noise
         ground = GroundMotion.of_machine(self.cfg, lat, ns if ground_seed is None else int(ground_seed))
-        self.noise_free = NoiseFreePulses(self.tracker, self.conditions, misalignment, ground, moving_base)
+        self.noise_free = NoiseFreePulses(self.tracker, self.conditions, misalignment, ground, moving_base,
+                                          longitudinal_jitter)
 
     # ------------------------------------------------------------ machine time
     @property

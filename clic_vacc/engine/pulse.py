@@ -49,20 +49,56 @@ class Pulse:
     tracked: bool = False  # True if fully tracked, False if from the exact linear model
 
 
+def linear_truth(tracker: Tracker, c: Condition, lm, bx, by, ux, uy, bpm_dx, bpm_dy, n_read: int,
+                 beam: PulseBeam | None, inc, jitter, deltas, spread: float | None = None):
+    """A linear pulse's readings and Truth from the set condition's linear outputs (bx, by: BPM
+    centroids minus offsets [m]; ux, uy: final (u, u') or None for a partial read): the offset
+    bunch's response added (exact), the population and energy jitter's derivative terms
+    (jitter_model.py) added where `deltas` is given. -> (bx, by, Truth)."""
+    offset = None if beam is None else beam.offset
+    if inc is not None:  # the offset bunch's motion adds (linear in the initial centroid)
+        bx = bx + inc.bpm_x[:n_read] @ offset[:2]
+        by = by + inc.bpm_y[:n_read] @ offset[2:]
+        if ux is not None:
+            ux = ux + np.tensordot(offset[:2], inc.final_x, 1)
+            uy = uy + np.tensordot(offset[2:], inc.final_y, 1)
+    energy, sigx, sigy = lm.final_energy, lm.final_sigx, lm.final_sigy
+    if deltas and inc is not None:  # the offset bunch at this pulse's own condition (second order)
+        dbx, dby, dux, duy = jitter.incoming_terms(tracker, c, beam, deltas, n_read, ux is not None)
+        bx, by = bx + dbx, by + dby
+        if dux is not None:
+            ux, uy = ux + dux, uy + duy
+    if deltas:
+        bx, by, ux, uy, energy, sigx, sigy = jitter.apply(deltas, bx, by, ux, uy, energy, sigx, sigy, n_read)
+        spread = None  # the pulse's own energies
+    if ux is not None:
+        ex, ey = final_emittance(lm.weight, energy, ux, uy, sigx, sigy)
+    else:
+        ex = ey = float("nan")
+    if spread is None:
+        spread = correlated_energy_spread(energy, lm.weight, tracker.bunch.n_energies)
+    truth = Truth(bx + bpm_dx[:n_read], by + bpm_dy[:n_read], np.ones(n_read), ex, ey,
+                  energy_spread_correlated=spread)
+    return bx, by, truth
+
+
 def noise_free_pulse(tracker: Tracker, cache: ConditionCache, mis: Misalignment, c: Condition, kx, ky,
                      upto_bpm: int | None, n_read: int, profile: bool, force_tracking: bool,
-                     beam: PulseBeam | None = None):
+                     beam: PulseBeam | None = None, jitter=None):
     """The noise-free part of a pulse, ((BPM centroids minus BPM offsets x,
     y, transmission, Truth, tracked), final): final is False for a pulse
     tracked only because its linear model is not built yet. `beam`: this
     pulse's incoming beam where it differs from the set one (jitter,
     imperfections.py): an offset bunch stays linear, a jittered
-    longitudinal condition is tracked."""
+    longitudinal condition is tracked, or, with `jitter` (a
+    jitter_model.ConditionJitter refreshed for this pulse, covering its
+    deltas), taken from the linear model plus the derivative terms."""
     lat, m, cfg = tracker.lattice, mis, tracker.cfg
     nb = lat.n_bpms
     offset = None if beam is None else beam.offset
     own_lon = beam is not None and beam.longitudinal_changed
-    tracked = profile or force_tracking or not cfg.linear_cache or own_lon
+    deltas = jitter.deltas(beam, c) if jitter is not None and own_lon else None
+    tracked = profile or force_tracking or not cfg.linear_cache or (own_lon and deltas is None)
     truth = None
     lm = None if tracked else cache.linear(c, wait=False)
     final = tracked or lm is not None
@@ -75,27 +111,20 @@ def noise_free_pulse(tracker: Tracker, cache: ConditionCache, mis: Misalignment,
         upto = nb if upto_bpm is None else n_read - 1
         inc = None if offset is None else beam.response(c, cache)
         extra = 0.0 if inc is None else inc.bound(offset)
+        if deltas is not None:
+            extra += jitter.reach(deltas)
         if cache.loss_free_bound(c, kx, ky, upto) + extra < cfg.iris_radius:
             bx, by = np.empty(n_read), np.empty(n_read)
             kernels.affine(lm.base_x, lm.resp_x.T, kx, n_read, bx)
             kernels.affine(lm.base_y, lm.resp_y.T, ky, n_read, by)
-            if inc is not None:  # the offset bunch's motion adds (linear in the initial centroid)
-                bx += inc.bpm_x[:n_read] @ offset[:2]
-                by += inc.bpm_y[:n_read] @ offset[2:]
+            ux = uy = None
             if upto_bpm is None:
                 ux, uy = np.empty_like(lm.final_base_x), np.empty_like(lm.final_base_y)
                 kernels.affine_final(lm.final_base_x, lm.final_resp_x, kx, ux)
                 kernels.affine_final(lm.final_base_y, lm.final_resp_y, ky, uy)
-                if inc is not None:
-                    ux += np.tensordot(offset[:2], inc.final_x, 1)
-                    uy += np.tensordot(offset[2:], inc.final_y, 1)
-                ex, ey = final_emittance(lm.weight, lm.final_energy, ux, uy, lm.final_sigx, lm.final_sigy)
-            else:
-                ex = ey = float("nan")
-            trans = np.ones(n_read)
-            truth = Truth(bx + m.bpm_dx[:n_read], by + m.bpm_dy[:n_read], trans, ex, ey,
-                          energy_spread_correlated=correlated_energy_spread(
-                              lm.final_energy, lm.weight, tracker.bunch.n_energies))
+            bx, by, truth = linear_truth(tracker, c, lm, bx, by, ux, uy, m.bpm_dx, m.bpm_dy, n_read, beam, inc,
+                                         jitter, deltas)
+            trans = truth.transmission
         else:
             tracked = True
     if tracked:
@@ -156,16 +185,37 @@ def _make_moving(tracker: Tracker, static: Misalignment, mode: str, atl: float, 
 
 def moving_pulse(tracker: Tracker, cache: ConditionCache, static: Misalignment, ground, c: Condition, kx, ky,
                  upto_bpm: int | None, n_read: int, profile: bool, force_tracking: bool, pulse_index: int,
-                 mode: str, resolution: float):
+                 mode: str, resolution: float, beam: PulseBeam | None = None, jitters=None):
     """noise_free_pulse for a machine whose offsets move (`ground`: a GroundMotion already
     advanced to this pulse): from the condition's MovingBase (moving_base.py), rebased or
     refreshed on its schedule, where the loss-free bound proves it exact; else tracked with
-    the offsets of the moment. -> (result, final, the offsets used [Misalignment])."""
+    the offsets of the moment. `beam`: a jittered incoming beam, taken on the linear path
+    only with `jitters` (a jitter_model.JitterModels) for its longitudinal jitter (an offset
+    alone is exact); else tracked at its own condition.
+    -> (result, final, the offsets used [Misalignment])."""
     lat, cfg = tracker.lattice, tracker.cfg
     nb = lat.n_bpms
     tracked = profile or force_tracking or not cfg.linear_cache
+    jitter = deltas = None
+    refreshed = False
+    if beam is not None and beam.longitudinal_changed and jitters is None:
+        tracked = True
+    if beam is not None and beam.longitudinal_changed and not tracked:
+        jitter = jitters.get(c)
+        if jitter.due(pulse_index, kx, ky):
+            ref_mis = ground.offsets(static)
+            refreshed = jitter.refresh(tracker, c, kx, ky, ref_mis, pulse_index, resolution)
+        deltas = jitter.deltas(beam, c)
+        if not jitter.covers(deltas):
+            tracked = True
     mb = None if tracked else cache.moving(c, _make_moving(tracker, static, mode, ground.params.atl_coefficient,
                                                            resolution))
+    if mb is not None and refreshed:
+        # the refresh's track of the set condition (these kicks, the offsets of now) lost nothing:
+        # a loss-free reference for the linear pulses, as a tracked pulse of the set condition is
+        tkx, tky = mb.total_kicks(kx, ky, ref_mis)
+        cum = Reach.from_track(kx, ky, jitter.reference.max_offset_per_bpm, None).cum_max
+        mb.tracked_reach = (Reach(tkx, tky, cum), mb.structure_shift(ref_mis) + mb.correction_size(), mb.rebases)
     if mb is not None:
         m_refresh, k_rebase = mb.schedule
         filled = getattr(mb, "filled", None)  # (structure fill count, shift + correction size) of the last check
@@ -193,23 +243,27 @@ def moving_pulse(tracker: Tracker, cache: ConditionCache, static: Misalignment, 
         if tracked_ref is not None and tracked_ref[2] == mb.rebases:
             ref, ref_shift, _ = tracked_ref
             reach = min(reach, ref.bound(tkx, tky, mb.lm.resp_max, upto) + shift + ref_shift + filled[2])
+        inc = None if beam is None or beam.offset is None else beam.response(c, cache)
+        if inc is not None:
+            reach += inc.bound(beam.offset)
+        if deltas is not None:
+            reach += jitter.reach(deltas)
         if reach + mb.error_bound < cfg.iris_radius:
             lm = mb.lm
             bx, by = mb.readings(kx, ky, mis, n_read, total=(tkx, tky))
+            ux = uy = None
             if upto_bpm is None:
                 ux, uy = mb.final_coordinates(kx, ky, mis, total=(tkx, tky))
-                ex, ey = final_emittance(lm.weight, lm.final_energy, ux, uy, lm.final_sigx, lm.final_sigy)
-            else:
-                ex = ey = float("nan")
-            trans = np.ones(n_read)
             spread = getattr(mb, "spread", None)
             if spread is None:  # of the condition's energies only: once per moving base
                 spread = mb.spread = correlated_energy_spread(lm.final_energy, lm.weight, tracker.bunch.n_energies)
-            truth = Truth(bx + mis.bpm_dx[:n_read], by + mis.bpm_dy[:n_read], trans, ex, ey,
-                          energy_spread_correlated=spread)
-            return (bx, by, trans, truth, False), True, mis
+            bx, by, truth = linear_truth(tracker, c, lm, bx, by, ux, uy, mis.bpm_dx, mis.bpm_dy, n_read, beam, inc,
+                                         jitter, deltas, spread)
+            return (bx, by, truth.transmission, truth, False), True, mis
     # tracked with the offsets of the moment (no resumed track: the offsets changed)
     mis = ground.offsets(static)
+    if beam is not None:  # its own beam: no reference for the set condition's linear pulses
+        return noise_free_pulse(tracker, cache, mis, c, kx, ky, upto_bpm, n_read, profile, True, beam)[0], True, mis
     before = cache.tracked_reach(c) if mb is not None else None
     result, final = noise_free_pulse(tracker, cache, mis, c, kx, ky, upto_bpm, n_read, profile, True)
     if mb is not None and upto_bpm is None and cache.tracked_reach(c) is not before:  # remembered: lost nothing
@@ -233,13 +287,30 @@ class NoiseFreePulses:
     next repeat). Moving offsets: never a repeat; moving_pulse, its linear
     bases following the offsets as `moving_base` (MOVING_BASES) says, or,
     for a pulse whose incoming beam is jittered, tracked at the offsets of now.
+
+    longitudinal_jitter (jitter_model.LONGITUDINAL_JITTER_MODES): 'tracked'
+    (default) tracks every pulse with population or energy jitter at its own
+    condition (and, on a moving machine, every jittered pulse); 'derivative'
+    takes such pulses from the linear model plus jitter_model's derivative
+    terms (`jitters`: its JitterModels), and a moving machine's offset-jittered
+    pulses from the linear path (exact), where the loss-free bound allows.
     """
 
     def __init__(self, tracker: Tracker, cache: ConditionCache, static: Misalignment, ground=None,
-                 moving_base: str = "bounded"):
+                 moving_base: str = "bounded", longitudinal_jitter: str = "tracked"):
+        from .jitter_model import LONGITUDINAL_JITTER_MODES, JitterModels
+
         if moving_base not in MOVING_BASES:
             raise SettingError(f"moving_base must be one of {MOVING_BASES}, got {moving_base!r}")
+        if longitudinal_jitter not in LONGITUDINAL_JITTER_MODES:
+            raise SettingError(f"longitudinal_jitter must be one of {LONGITUDINAL_JITTER_MODES}, "
+                               f"got {longitudinal_jitter!r}")
         self.tracker, self.cache, self.static, self.ground, self.moving_base = tracker, cache, static, ground, moving_base
+        self.longitudinal_jitter = longitudinal_jitter
+        cfg = tracker.cfg
+        self.jitters = None
+        if longitudinal_jitter == "derivative":
+            self.jitters = JitterModels(cfg.bunch_population_jitter, cfg.energy_jitter)
 
     def offsets(self) -> Misalignment:
         """The offsets of the elements now: static + ground motion (the static ones if nothing moves)."""
@@ -253,16 +324,27 @@ class NoiseFreePulses:
         (a moving base's refresh schedule)."""
         if self.ground is not None:
             self.ground.advance_pulses(1)
-            if beam is not None:  # moving and jittered: tracked at the offsets of now
+            if beam is not None and self.jitters is None:  # moving and jittered: tracked at the offsets of now
                 return noise_free_pulse(self.tracker, self.cache, self.offsets(), c, kx, ky,
                                         upto_bpm, n_read, profile, True, beam)[0]
             return moving_pulse(self.tracker, self.cache, self.static, self.ground, c, kx, ky, upto_bpm, n_read,
-                                profile, force_tracking, pulse_index, self.moving_base, resolution)[0]
+                                profile, force_tracking, pulse_index, self.moving_base, resolution, beam,
+                                self.jitters)[0]
         if (rep := self.cache.repeat(c, key)) is not None:
             bx, by, trans, truth, tracked = rep
             return bx, by, trans, truth.copy(), tracked
+        jitter = None
+        if self.jitters is not None and beam is not None and beam.longitudinal_changed and not (
+                profile or force_tracking):
+            jitter = self.jitters.get(c)
+            if jitter.due(pulse_index, kx, ky) and jitter.refresh(self.tracker, c, kx, ky, self.static, pulse_index,
+                                                          resolution):
+                # the refresh's own track of the set condition is a loss-free reference for its linear pulses
+                self.cache.remember(c, Reach.from_track(kx, ky, jitter.reference.max_offset_per_bpm, None))
+            if not jitter.covers(jitter.deltas(beam, c)):
+                jitter = None
         result, final = noise_free_pulse(self.tracker, self.cache, self.static, c, kx, ky,
-                                         upto_bpm, n_read, profile, force_tracking, beam)
+                                         upto_bpm, n_read, profile, force_tracking, beam, jitter)
         self.cache.keep_pulse(key, result, final)
         return result
 
