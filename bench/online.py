@@ -1,11 +1,16 @@
 """Benchmark: machine A in operation for a span of machine time, in-process.
 
-Ground motion of the operational profile (quiet site: ATL 1e-18 m^2/(s m) and
-1.5 nm quadrupole vibration; `--site noisy` for the noisy one) and the
-interleaved DW feedback (a test pulse every `--every` pulses, N/10 at
-p0 +- delta; responses measured once at start-up). The operational error
-models (jitter, BPM gain and drift, calibration) are helper "errors"' work
-and are NOT in this machine yet: ground motion alone.
+The operational profile (machines/profiles/operational.yaml: quiet-site ATL
+ground motion 1e-18 m^2/(s m), 1.5 nm quadrupole vibration, incoming,
+population and energy jitter, BPM gain errors and offset drift, corrector
+calibration and gradient errors; `--site noisy` for the noisy site;
+`--ground-only` for the ground motion alone, as this bench ran before the
+errors existed) and the interleaved DW feedback (a test pulse every `--every`
+pulses, N/10 at p0 +- delta; responses measured once at start-up, inside
+machine time). Pulses with population or energy jitter are tracked one by one
+(`--longitudinal-jitter tracked`, default: exact) or taken from the derivative
+model (`derivative`, engine/jitter_model.py; its error on full A is measured
+by bench/jitter_model.py).
 
 The start is the machine DW-corrected by the procedure on the static machine
 (reported, not timed). Prints the start-up (model builds, structure responses, response
@@ -15,6 +20,7 @@ fraction and the truth emittance at the start and at the end; the last line is
 measured when `--seconds 3600`, else extrapolated from the loop's rate (said so
 on the line before).
 Usage: python bench/online.py [--machine A] [--final-energy eV] [--seconds 3600] [--every 10]
+                              [--site noisy] [--ground-only] [--longitudinal-jitter tracked|derivative]
 """
 from __future__ import annotations
 
@@ -33,7 +39,7 @@ from clic_vacc.engine.ground_motion import PULSE_RATE  # noqa: E402
 from clic_vacc.engine.machine import Machine  # noqa: E402
 from clic_vacc.engine.profiles import load_profile  # noqa: E402
 
-APPLIED = ("ground_motion_atl", "quadrupole_vibration_rms")  # what the Machine applies today
+GROUND = ("ground_motion_atl", "quadrupole_vibration_rms")  # --ground-only
 
 
 def main() -> None:
@@ -44,8 +50,12 @@ def main() -> None:
     ap.add_argument("--every", type=int, default=10)
     ap.add_argument("--site", default=None, help="profile variant (noisy)")
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--ground-only", action="store_true", help="ground motion and vibration only, no other error")
+    ap.add_argument("--longitudinal-jitter", default="tracked", choices=("tracked", "derivative"))
     args = ap.parse_args()
-    prof = {k: v for k, v in load_profile("operational", args.site).items() if k in APPLIED}
+    prof = load_profile("operational", args.site)
+    if args.ground_only:
+        prof = {k: v for k, v in prof.items() if k in GROUND}
     over = dict(prof, **({} if args.final_energy is None else {"final_energy": args.final_energy}))
     s = CorrectionSettings(method="DW")
     # the start: the machine DW-corrected as a dedicated procedure on the static machine (not timed)
@@ -56,11 +66,11 @@ def main() -> None:
     print(f"DW procedure on the static machine (not timed below): {time.perf_counter() - t_dw:.1f} s, "
           f"gamma eps_y {static.pulse().truth.emittance_y:.4e} m")
     t0 = time.perf_counter()
-    m = Machine(load_machine_config(args.machine, **over), seed=args.seed)
+    m = Machine(load_machine_config(args.machine, **over), seed=args.seed, longitudinal_jitter=args.longitudinal_jitter)
     iface = InProcessMachine(m)
     iface.set_correctors(dw.kicks_x, dw.kicks_y)
-    print(f"machine {args.machine}: {m.n_correctors} correctors, {m.n_bpms} BPMs; ground motion {prof}; "
-          f"jitter and the other operational errors: not in the machine yet (helper 'errors')")
+    print(f"machine {args.machine}: {m.n_correctors} correctors, {m.n_bpms} BPMs; profile {prof}; "
+          f"population/energy-jitter pulses: {args.longitudinal_jitter}")
     e_start = m.pulse().truth.emittance_y
     n = int(round(args.seconds * PULSE_RATE))
     marks = {}
@@ -80,7 +90,9 @@ def main() -> None:
     print(f"feedback loop: {loop_pulses} pulses in {loop_s:.1f} s = {1e3 * loop_s / max(loop_pulses, 1):.3f} ms per pulse; "
           f"{len(res.steps)} window steps")
     print(f"machine time {m.time:.1f} s; beam {res.beam}")
-    print(f"gamma eps_y (truth): start {e_start:.4e} m, end {e_end:.4e} m")
+    print(f"gamma eps_y (truth, one pulse each): start {e_start:.4e} m, end {e_end:.4e} m")
+    if m.noise_free.jitters is not None:
+        print(f"jitter model: {m.noise_free.jitters.stats()}")
     hour = 3600.0 * PULSE_RATE
     if n >= hour:
         value = t_end - t0

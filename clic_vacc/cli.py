@@ -179,7 +179,8 @@ def cmd_operation(args) -> int:
                                      profile=args.profile, machine_overrides=over,
                                      settings=json.loads(args.settings or "{}"),
                                      options=json.loads(args.options or "{}"), sample_s=args.sample,
-                                     bpm_resolution=args.bpm_resolution)
+                                     bpm_resolution=args.bpm_resolution,
+                                     longitudinal_jitter=args.longitudinal_jitter)
         print(f"operation: {len(tasks)} tasks -> {args.out}", flush=True)
         t0 = time.perf_counter()
         results = run_operation_study(tasks, args.out, workers=args.workers, scheduler=args.scheduler,
@@ -432,6 +433,9 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--settings", help="JSON of CorrectionSettings overrides of the DW set-up")
     sp.add_argument("--options", help='JSON of strategy options for every feedback: {"gain": 0.5, "averages": 2}')
     sp.add_argument("--bpm-resolution", type=float, help="BPM resolution [m] (default: the machine file's)")
+    sp.add_argument("--longitudinal-jitter", default="derivative", choices=("derivative", "tracked"),
+                    help="pulses with population/energy jitter: the derivative model (engine/jitter_model.py) "
+                         "or tracked one by one")
     sp.add_argument("--workers", type=int, help="local worker processes (default: all cores; 0 = in this process)")
     sp.add_argument("--scheduler", help="address of an existing Dask scheduler (tcp://host:8786)")
     sp.add_argument("--out", default="out/operation")

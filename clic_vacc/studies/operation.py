@@ -81,7 +81,8 @@ class OperationTask:
     """One run. duration_s, sample_s: machine time [s]; profile: 'name[:variant]' or '' (applied
     before machine_overrides); settings: CorrectionSettings overrides of the DW set-up (the static
     correction, periodic-DW, the feedbacks); options: strategy gain/averages; bpm_resolution [m]
-    (None: the machine file's)."""
+    (None: the machine file's); longitudinal_jitter: 'derivative' (jitter_model.py, the default:
+    an hour of full A is otherwise ~4x dearer) or 'tracked' (every jittered pulse tracked)."""
 
     machine: str
     seed: int
@@ -93,6 +94,7 @@ class OperationTask:
     options: dict = field(default_factory=dict)
     sample_s: float = 30.0
     bpm_resolution: float | None = None
+    longitudinal_jitter: str = "derivative"  # Machine's: pulses with population/energy jitter (jitter_model.py)
 
     @property
     def task_id(self) -> str:
@@ -133,7 +135,8 @@ def _overrides(profile: str, machine_overrides: dict) -> dict:
 def make_operation_tasks(machines, seeds, strategies, duration_s: float, profile: str = "operational:noisy",
                          machine_overrides: dict | None = None, settings: dict | None = None,
                          options: dict | None = None, sample_s: float = 30.0,
-                         bpm_resolution: float | None = None) -> list[OperationTask]:
+                         bpm_resolution: float | None = None,
+                         longitudinal_jitter: str = "derivative") -> list[OperationTask]:
     """The tasks, strategy-major (so parallel workers start on different machines); every input is
     checked first (ValueError with the reason: unknown strategy, k < 2, duration or sample <= 0,
     a machine file or profile that does not load, a bad DW setting), before anything runs."""
@@ -143,6 +146,11 @@ def make_operation_tasks(machines, seeds, strategies, duration_s: float, profile
         raise ValueError(f"operation: sample interval must be > 0 s, got {sample_s!r}")
     if sample_s * PULSE_RATE < 1:
         raise ValueError(f"operation: sample interval {sample_s} s is shorter than one pulse")
+    from ..engine.jitter_model import LONGITUDINAL_JITTER_MODES
+
+    if longitudinal_jitter not in LONGITUDINAL_JITTER_MODES:
+        raise ValueError(f"operation: longitudinal_jitter must be one of {LONGITUDINAL_JITTER_MODES}, "
+                         f"got {longitudinal_jitter!r}")
     seeds = [int(s) for s in seeds]
     if not seeds or not list(machines):
         raise ValueError("operation: no machine or no seed")
@@ -155,7 +163,7 @@ def make_operation_tasks(machines, seeds, strategies, duration_s: float, profile
         load_machine_config(m, **over)  # ConfigError names the key
     names = list(dict.fromkeys(p.name for p in parsed))
     return [OperationTask(m, s, n, float(duration_s), profile, dict(machine_overrides or {}), dict(settings or {}),
-                          dict(options or {}), float(sample_s), bpm_resolution)
+                          dict(options or {}), float(sample_s), bpm_resolution, longitudinal_jitter)
             for m in machines for n in names for s in seeds]
 
 
@@ -178,7 +186,8 @@ def static_key(task: OperationTask) -> str:
     over = dict(task.overrides(), **{k: 0.0 for k in MOVING_PARAMETERS})
     return _hash(dict(machine=task.machine, seed=machine_seed(task.machine, task.seed),
                       params=machine_parameters(task.machine, over), settings=dataclasses.asdict(task.dw_settings()),
-                      bpm_resolution=task.bpm_resolution, version=__version__))
+                      bpm_resolution=task.bpm_resolution, longitudinal_jitter=task.longitudinal_jitter,
+                      version=__version__))
 
 
 def static_phase(task: OperationTask, cache_dir: str | None) -> dict:
@@ -204,7 +213,8 @@ def _static_phase(task: OperationTask, key: str) -> dict:
     t0 = time.perf_counter()
     over = dict(task.overrides(), **{k: 0.0 for k in MOVING_PARAMETERS})
     m = Machine(load_machine_config(task.machine, **over), seed=machine_seed(task.machine, task.seed),
-                noise_seed=int(key[:8], 16), bpm_resolution=task.bpm_resolution)
+                noise_seed=int(key[:8], 16), bpm_resolution=task.bpm_resolution,
+                longitudinal_jitter=task.longitudinal_jitter)
     iface = InProcessMachine(m)
     dw = task.dw_settings()
     res = run_correction(iface, dw)
@@ -321,7 +331,7 @@ def run_operation_task(task: OperationTask | dict, cache_dir: str | None = None)
     t1 = time.perf_counter()
     try:
         m = Machine(cfg, seed=machine_seed(task.machine, task.seed), noise_seed=int(task.task_id[:8], 16),
-                    bpm_resolution=task.bpm_resolution)
+                    bpm_resolution=task.bpm_resolution, longitudinal_jitter=task.longitudinal_jitter)
         iface = InProcessMachine(m)
         iface.set_correctors(st["kicks_x"], st["kicks_y"])
         if m.time != 0.0:
@@ -361,6 +371,7 @@ def run_operation_task(task: OperationTask | dict, cache_dir: str | None = None)
                 test_fraction=obs.tests / total if total else None,
                 dedicated_pulses=run.dedicated_pulses, procedures=run.procedures, steps=run.steps,
                 pulses_run=run.pulses, beam=run.beam, samples=obs.samples,
+                jitter_model=None if m.noise_free.jitters is None else m.noise_free.jitters.stats(),
                 wall_s=time.perf_counter() - t0, wall_static_s=t1 - t0, wall_run_s=time.perf_counter() - t1)
 
 
