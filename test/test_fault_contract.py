@@ -16,7 +16,8 @@ a short linac (machine A to 20 GeV), plus the ROS-free pieces it rests on.
   /rosout likewise, /diagnostics keeps every count;
 * start-up slots are not missed pulses (missed_pulses 0 after a clean start at 50 Hz);
 * dw_corrector mode:=feedback keeps the contract: a foreign change exits 5, the machine
-  lost 4, each with the test pattern switched off and the last step's kicks put back.
+  lost 4, a machine that goes on running but pulses too rarely (its rate lowered at run
+  time) 3, each with the test pattern switched off and the last step's kicks put back.
 """
 from __future__ import annotations
 
@@ -41,8 +42,8 @@ from std_msgs.msg import Float64, Float64MultiArray, String  # noqa: E402
 import ros_helpers  # noqa: E402
 from clic_vacc_nodes import conversions as cv  # noqa: E402
 from clic_vacc_nodes.ros_requests import named_planes  # noqa: E402
-from test_linac_sim_node import (QUICK_START, _diag_statuses, add_request_publishers, node_command,  # noqa: E402
-                                 running_machine, write_short_machine)
+from test_linac_sim_node import (QUICK_START, _diag_statuses, _get_parameter, _set_parameters,  # noqa: E402
+                                 add_request_publishers, node_command, running_machine, write_short_machine)
 from test_nodes_e2e import E2E_TOPICS, _sim_params, first_progress, reset_machine, run_corrector  # noqa: E402
 
 FAULT_TOPICS = E2E_TOPICS + [(cv.TOPIC_REQUEST_ACK, String, cv.ACK_QOS)]
@@ -374,6 +375,62 @@ def test_feedback_the_machine_lost_exits_4_with_the_pattern_off(machine):
     finally:
         if stalled:
             os.kill(proc.pid, signal.SIGCONT)
+        _switch_pattern_off(lis)
+        reset_machine(machine)
+
+
+def _slow_until_timeout(wait_first, slowed, rate_hz=0.01):
+    """A `during` for run_corrector: after wait_first(dw, lis), lower the machine's pulse rate at
+    run time (`ros2 param set linac_sim rate_hz`: one pulse now, the next 1/rate_hz later) until
+    the corrector reports a timeout, then set the rate found back; `slowed` holds that rate, so
+    the caller's clean-up can set it back whatever failed. The machine keeps republishing its
+    readback and status every second meanwhile: running, not lost."""
+    def slow(dw, lis):
+        wait_first(dw, lis)
+        n0 = len(lis.snapshot(cv.TOPIC_DIAGNOSTICS))
+        found = _get_parameter(lis, "linac_sim", "rate_hz")
+        assert all(r.successful for r in _set_parameters(lis, "linac_sim", rate_hz=rate_hz))
+        slowed["rate_hz"] = found
+        try:
+            lis.wait_for(lambda: any(st.name.endswith("dw_corrector/ros_machine") and "timed out" in st.message
+                                     for a in lis.snapshot(cv.TOPIC_DIAGNOSTICS)[n0:] for st in a.status), 60,
+                         "the corrector's timeout report")
+        finally:
+            set_back = all(r.successful for r in _set_parameters(lis, "linac_sim", rate_hz=found))
+            if set_back:
+                slowed.clear()
+            assert set_back, f"rate_hz {found} refused"
+    return slow
+
+
+def test_feedback_a_machine_pulsing_too_rarely_times_out_exit_3_with_the_pattern_off(machine):
+    """mode:=feedback, after 3 window steps the machine's rate is lowered at run time to 0.01 Hz
+    (a rate reduction a control room can meet: it goes on running, its readback and status come
+    every second, but no pulse for timeout_s): exit 3 (timeout, not machine lost); the rate is
+    set back within the clean-up's wait, so the pattern is switched off and the last completed
+    step's kicks and the nominal condition found at start are put back."""
+    lis, nominal = machine["listener"], machine["nominal_population"]
+    slowed = {}
+    slow = _slow_until_timeout(_steps(3), slowed)
+
+    try:
+        out = run_corrector(machine, dict(FEEDBACK, timeout_s=5.0), during=slow)
+        s = out["summary"]
+        assert out["rc"] == 3 and s["status"] == "timeout", out["log"][-4000:]
+        assert "timed out after" in s["error"] and "the machine is running" in s["error"], s["error"]
+        assert s["mode"] == "feedback" and s.get("test_pattern") == "off", s
+        assert all(p["mode"] == "feedback" for p in out["progress"]) and len(out["progress"]) >= 3
+        assert not s["left"] and "restore_error" not in s, s
+        done = _settings(s, "restored") | _settings(s, "unchanged")
+        assert set(done) == {"kicks_x", "kicks_y", "bunch_population", "energy_offset", "energy_offset_mode",
+                             "quad_scaling"}, done
+        st = _state(lis)
+        assert (st.bunch_population, st.energy_offset, st.quad_scale_f, st.quad_scale_d) == (nominal, 0.0, 1.0, 1.0), st
+        _assert_kicks_of_last_step(out, lis)
+        _assert_no_test_pulse_after(lis, nominal)
+    finally:
+        if slowed:
+            _set_parameters(lis, "linac_sim", rate_hz=slowed["rate_hz"])
         _switch_pattern_off(lis)
         reset_machine(machine)
 
