@@ -360,9 +360,11 @@ class RosMachine(MachineInterface):
                         why = (f"the machine has been silent for {silent:.1f} s" if silent >= self.timeout_s
                                else "the machine sent part of it only")
                     else:
-                        why = (f"the machine is running (pulses {newest0 + 1}..{m.newest} arrived, "
-                               f"{m.discarded - discarded0} discarded as not under the requested state) "
-                               f"but did not deliver")
+                        # no pulse at all (a machine pulsing rarely): its readback said it runs
+                        arrived = (f"pulses {newest0 + 1}..{m.newest} arrived" if m.newest > newest0
+                                   else "no pulse arrived, its readback did")
+                        why = (f"the machine is running ({arrived}, {m.discarded - discarded0} discarded as "
+                               f"not under the requested state) but did not deliver")
                     error = MachineTimeout(f"timed out after {now - start:.1f} s waiting for {what}: {why}")
                 else:
                     self._cond.wait(timeout=WAIT_POLL_S)

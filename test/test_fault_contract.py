@@ -418,6 +418,8 @@ def test_feedback_a_machine_pulsing_too_rarely_times_out_exit_3_with_the_pattern
         s = out["summary"]
         assert out["rc"] == 3 and s["status"] == "timeout", out["log"][-4000:]
         assert "timed out after" in s["error"] and "the machine is running" in s["error"], s["error"]
+        # the pulses it names arrived in the wait (none when the rate fell before it began)
+        assert all(int(a) <= int(b) for a, b in re.findall(r"pulses (\d+)\.\.(\d+) arrived", s["error"])), s["error"]
         assert s["mode"] == "feedback" and s.get("test_pattern") == "off", s
         assert all(p["mode"] == "feedback" for p in out["progress"]) and len(out["progress"]) >= 3
         assert not s["left"] and "restore_error" not in s, s
