@@ -12,8 +12,9 @@ machine time). Pulses with population or energy jitter are tracked one by one
 model (`derivative`, engine/jitter_model.py; its error on full A is measured
 by bench/jitter_model.py).
 
-The start is the machine DW-corrected by the procedure on the static machine
-(reported, not timed). Prints the start-up (model builds, structure responses, response
+The start is the machine DW-corrected by the procedure on its static twin (the
+same machine, seed and static errors, ground motion, vibration and BPM drift
+off, as the operation study's static phase; reported, not timed). Prints the start-up (model builds, structure responses, response
 measurement) and the pulse loop separately, the machine time run, the test
 fraction and the truth emittance at the start and at the end; the last line is
 `online_hour_s: X`, the wall time of one hour of machine time (180,000 pulses):
@@ -38,6 +39,7 @@ from clic_vacc.engine.config import load_machine_config  # noqa: E402
 from clic_vacc.engine.ground_motion import PULSE_RATE  # noqa: E402
 from clic_vacc.engine.machine import Machine  # noqa: E402
 from clic_vacc.engine.profiles import load_profile  # noqa: E402
+from clic_vacc.studies.operation import MOVING_PARAMETERS  # noqa: E402
 
 GROUND = ("ground_motion_atl", "quadrupole_vibration_rms")  # --ground-only
 
@@ -59,9 +61,11 @@ def main() -> None:
     over = dict(prof, **({} if args.final_energy is None else {"final_energy": args.final_energy}))
     s = CorrectionSettings(method="DW")
     # the start: the machine DW-corrected as a dedicated procedure on the static machine (not timed)
-    cut = {} if args.final_energy is None else {"final_energy": args.final_energy}
     t_dw = time.perf_counter()
-    static = Machine(load_machine_config(args.machine, **cut), seed=args.seed)
+    # the static twin: the same machine and static errors (gains, calibration, gradients), nothing moving
+    twin = dict(over, **{k: 0.0 for k in MOVING_PARAMETERS})
+    static = Machine(load_machine_config(args.machine, **twin), seed=args.seed,
+                     longitudinal_jitter=args.longitudinal_jitter)
     dw = run_correction(InProcessMachine(static), s)
     print(f"DW procedure on the static machine (not timed below): {time.perf_counter() - t_dw:.1f} s, "
           f"gamma eps_y {static.pulse().truth.emittance_y:.4e} m")

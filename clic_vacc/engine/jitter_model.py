@@ -155,7 +155,9 @@ class ConditionJitter:
         have stayed as they are for as many of this condition's pulses as a refresh has tracks;
         until then `kicks_changed` is true and the pulse is tracked, so kicks that keep changing
         (a response measurement, a fast feedback's test beams) cost at most twice what tracking
-        every pulse costs, and steady kicks are refreshed once."""
+        every pulse costs, and steady kicks are refreshed once. If the kicks before lasted no more
+        than twice that, the wait is twice as long (a fast feedback: its pulses are tracked, as
+        cheap as the model would be)."""
         self.kicks_changed = False
         same = kx is None or self.refreshed_at is None or (
             np.array_equal(kx, self._kicks[0]) and np.array_equal(ky, self._kicks[1]))
@@ -163,9 +165,14 @@ class ConditionJitter:
             return self.refreshed_at is None or int(pulse_index) - self.refreshed_at >= self.every
         pending = getattr(self, "_pending", None)
         if pending is None or not (np.array_equal(kx, pending[0]) and np.array_equal(ky, pending[1])):
+            if pending is not None:
+                self._last_span = self._stable  # how long the previous kicks lasted (this condition's pulses)
             self._pending, self._stable = (np.array(kx, dtype=float), np.array(ky, dtype=float)), 0
         self._stable += 1
-        if self._stable > self.tracks_per_refresh():
+        n = self.tracks_per_refresh()
+        last = getattr(self, "_last_span", None)
+        # refresh once steady, unless the kicks last changed sooner than a refresh pays back
+        if self._stable > n and (last is None or last > 2 * n or self._stable > 2 * n):
             return True
         self.kicks_changed = True
         return False
