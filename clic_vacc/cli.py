@@ -433,9 +433,9 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--settings", help="JSON of CorrectionSettings overrides of the DW set-up")
     sp.add_argument("--options", help='JSON of strategy options for every feedback: {"gain": 0.5, "averages": 2}')
     sp.add_argument("--bpm-resolution", type=float, help="BPM resolution [m] (default: the machine file's)")
-    sp.add_argument("--longitudinal-jitter", default="derivative", choices=("derivative", "tracked"),
-                    help="pulses with population/energy jitter: the derivative model (engine/jitter_model.py) "
-                         "or tracked one by one")
+    sp.add_argument("--longitudinal-jitter", default="tracked", choices=("tracked", "derivative"),
+                    help="pulses with population/energy jitter: tracked one by one (exact) or from the "
+                         "interpolation model (engine/jitter_model.py; slower on a moving full A)")
     sp.add_argument("--workers", type=int, help="local worker processes (default: all cores; 0 = in this process)")
     sp.add_argument("--scheduler", help="address of an existing Dask scheduler (tcp://host:8786)")
     sp.add_argument("--out", default="out/operation")

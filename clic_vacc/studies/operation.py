@@ -81,8 +81,10 @@ class OperationTask:
     """One run. duration_s, sample_s: machine time [s]; profile: 'name[:variant]' or '' (applied
     before machine_overrides); settings: CorrectionSettings overrides of the DW set-up (the static
     correction, periodic-DW, the feedbacks); options: strategy gain/averages; bpm_resolution [m]
-    (None: the machine file's); longitudinal_jitter: 'derivative' (jitter_model.py, the default:
-    an hour of full A is otherwise ~4x dearer) or 'tracked' (every jittered pulse tracked)."""
+    (None: the machine file's); longitudinal_jitter: 'tracked' (default: every jittered pulse
+    tracked, exact) or 'derivative' (jitter_model.py: cheaper only where the kicks and offsets stay
+    put; on a moving full A with the profile's vibration it refreshes every 25 pulses and is slower,
+    docs/operation.md)."""
 
     machine: str
     seed: int
@@ -94,7 +96,7 @@ class OperationTask:
     options: dict = field(default_factory=dict)
     sample_s: float = 30.0
     bpm_resolution: float | None = None
-    longitudinal_jitter: str = "derivative"  # Machine's: pulses with population/energy jitter (jitter_model.py)
+    longitudinal_jitter: str = "tracked"  # Machine's: pulses with population/energy jitter (jitter_model.py)
 
     @property
     def task_id(self) -> str:
@@ -136,7 +138,7 @@ def make_operation_tasks(machines, seeds, strategies, duration_s: float, profile
                          machine_overrides: dict | None = None, settings: dict | None = None,
                          options: dict | None = None, sample_s: float = 30.0,
                          bpm_resolution: float | None = None,
-                         longitudinal_jitter: str = "derivative") -> list[OperationTask]:
+                         longitudinal_jitter: str = "tracked") -> list[OperationTask]:
     """The tasks, strategy-major (so parallel workers start on different machines); every input is
     checked first (ValueError with the reason: unknown strategy, k < 2, duration or sample <= 0,
     a machine file or profile that does not load, a bad DW setting), before anything runs."""
