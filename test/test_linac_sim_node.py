@@ -870,7 +870,10 @@ def test_a_second_machine_is_refused_one_under_another_namespace_runs(machine_ru
         assert "Traceback" not in log
         assert late.wait(FIRST_PULSE_TIMEOUT_S) == 3, late.log_path.read_text()
         log = late.log_path.read_text()
-        assert "refusing to" in log and "/clic/bpm/x" in log and "Traceback" not in log, log
+        # its one look may also catch the first machine (discovery was quick): then it refuses at start,
+        # by the topic or by the node name, as `same` may
+        assert "refusing to" in log and "Traceback" not in log, log
+        assert "/clic/bpm/x" in log or "other node(s) named /linac_sim in the graph" in log, log
         assert other.poll() is None
         shared = [st.message for st, _ in _diag_statuses(lis, "linac_sim/machine", DiagnosticStatus.ERROR)]
         assert not any("/m2/" in m for m in shared), shared  # different topics: nobody shares them
