@@ -844,8 +844,9 @@ def test_run_time_parameters_apply_between_pulses(machine_run, layout):
 @pytest.mark.timeout(1200)  # three machines start at once, each up to FIRST_PULSE_TIMEOUT_S to pulse
 def test_a_second_machine_is_refused_one_under_another_namespace_runs(machine_run):
     """Two machines in one domain: one on the same topics exits 3 with the
-    reason (also one that looked at the graph only once at start and missed
-    the first machine: it gives up on the first machine's status); one under
+    reason (also one that looks at the graph only once at start: it refuses
+    then if that look finds the first machine, else it gives up on the first
+    machine's status; which one happens is a race of discovery); one under
     /m2 runs beside them (its topics are /m2/clic/...)."""
     lis, tmp = machine_run["listener"], machine_run["tmp"]
     env = ros_helpers.base_env() | {"ROS_DOMAIN_ID": str(machine_run["domain_id"]),
