@@ -51,6 +51,7 @@ from collections import OrderedDict
 import numpy as np
 
 from .condition import Condition
+from .linear_model import Reach
 from .misalignment import Misalignment
 
 LONGITUDINAL_JITTER_MODES = ("tracked", "derivative")
@@ -120,11 +121,16 @@ class _Curve:
 
     def change(self, field: str, delta: float, n: int | None = None, coefficients=None):
         c = self.coefficients(delta) if coefficients is None else coefficients
-        out = None
-        for cj, v in zip(c, self.values):
-            a = v[field] if n is None else v[field][:n]
-            out = cj * a if out is None else out + cj * a
-        return out
+        return _combine(c, self.values, field, n)
+
+
+def _combine(coefficients, nodes, field: str, n: int | None = None):
+    """sum_j coefficients_j nodes_j[field] (its first n entries), in node order."""
+    out = None
+    for cj, v in zip(coefficients, nodes):
+        a = v[field] if n is None else v[field][:n]
+        out = cj * a if out is None else out + cj * a
+    return out
 
 
 class ConditionJitter:
@@ -246,21 +252,21 @@ class ConditionJitter:
         if getattr(self, "_incoming", None) is None:
             sizes = beam.errors.beam_sizes
             zero = beam.errors.incoming_response(c, _TrackerCache(tracker))
-            self._incoming, self._incoming_at, self._incoming_cross = {}, {}, None
+            self._incoming, at_nodes, self._incoming_cross = {}, {}, None
             for name, curve in self.params.items():
                 at = [build_incoming_response(tracker, *self._perturbed(tracker, c, name, float(t)), sizes)
                       for t in curve.nodes]
                 self._incoming[name] = [{f: getattr(r, f) - getattr(zero, f) for f in fields} for r in at]
-                self._incoming_at[name] = at
+                at_nodes[name] = at
             if len(self.params) == 2:  # the cross term, as for the pulse (refresh): energy nodes at p*
                 cp, ce = self.params["population"], self.params["energy"]
                 ip = int(np.argmax(cp.nodes))
                 p_star = float(cp.nodes[ip])
                 lon_p, _ = self._perturbed(tracker, c, "population", p_star)
                 e0 = tracker.longitudinal(c)[1]
-                a = self._incoming_at["population"][ip]
+                a = at_nodes["population"][ip]
                 self._incoming_cross = []
-                for t, b in zip(ce.nodes, self._incoming_at["energy"]):
+                for t, b in zip(ce.nodes, at_nodes["energy"]):
                     both = build_incoming_response(tracker, lon_p, e0 * (1.0 + float(t)), sizes)
                     self._incoming_cross.append({f: (getattr(both, f) - getattr(a, f) - getattr(b, f)
                                                      + getattr(zero, f)) / p_star for f in fields})
@@ -272,7 +278,7 @@ class ConditionJitter:
             terms.append((self.params["energy"].coefficients(deltas["energy"]) * deltas["population"],
                           self._incoming_cross))
         for coef, nodes in terms:
-            t = {f: sum(cj * node[f] for cj, node in zip(coef, nodes)) for f in fields}
+            t = {f: _combine(coef, nodes, f) for f in fields}
             dbx += t["bpm_x"][:n_read] @ o[:2]
             dby += t["bpm_y"][:n_read] @ o[2:]
             if final:
@@ -310,7 +316,7 @@ class ConditionJitter:
             coef = ce.coefficients(deltas["energy"]) * vp
 
             def cross(field, n=None):
-                return sum(cj * (m[field] if n is None else m[field][:n]) for cj, m in zip(coef, self.mixed))
+                return _combine(coef, self.mixed, field, n)
             bx, by = bx + cross("bx", n_read), by + cross("by", n_read)
             if ux is not None:
                 ux, uy = ux + cross("ux"), uy + cross("uy")
@@ -358,6 +364,20 @@ class JitterModels:
         else:
             self._models.move_to_end(c)
         return m
+
+    def prepare(self, tracker, c: Condition, beam, kx, ky, offsets, pulse_index: int, resolution: float):
+        """Everything a jittered pulse of set condition c needs before it is made: c's model,
+        refreshed if due (`offsets()`: the offsets of now, asked for only then). -> (the model if
+        it covers this pulse, else None: track it; (offsets, Reach) of a refresh that lost
+        nothing, else None: the refresh's own track of c with these kicks, a loss-free reference
+        for c's linear pulses)."""
+        jitter = self.get(c)
+        fresh = None
+        if jitter.due(pulse_index, kx, ky):
+            mis = offsets()
+            if jitter.refresh(tracker, c, kx, ky, mis, pulse_index, resolution):
+                fresh = (mis, Reach.from_track(kx, ky, jitter.reference.max_offset_per_bpm, None))
+        return (jitter if jitter.covers(jitter.deltas(beam, c)) else None), fresh
 
     def stats(self) -> dict:
         """Refreshes, current intervals and the worst staleness seen [m], over the kept conditions."""

@@ -196,26 +196,24 @@ def moving_pulse(tracker: Tracker, cache: ConditionCache, static: Misalignment, 
     lat, cfg = tracker.lattice, tracker.cfg
     nb = lat.n_bpms
     tracked = profile or force_tracking or not cfg.linear_cache
-    jitter = deltas = None
-    refreshed = False
-    if beam is not None and beam.longitudinal_changed and jitters is None:
-        tracked = True
+    jitter = deltas = fresh = None
     if beam is not None and beam.longitudinal_changed and not tracked:
-        jitter = jitters.get(c)
-        if jitter.due(pulse_index, kx, ky):
-            ref_mis = ground.offsets(static)
-            refreshed = jitter.refresh(tracker, c, kx, ky, ref_mis, pulse_index, resolution)
-        deltas = jitter.deltas(beam, c)
-        if not jitter.covers(deltas):
+        if jitters is not None:
+            jitter, fresh = jitters.prepare(tracker, c, beam, kx, ky, lambda: ground.offsets(static), pulse_index,
+                                            resolution)
+        if jitter is None:
             tracked = True
+        else:
+            deltas = jitter.deltas(beam, c)
     mb = None if tracked else cache.moving(c, _make_moving(tracker, static, mode, ground.params.atl_coefficient,
                                                            resolution))
-    if mb is not None and refreshed:
+    if mb is not None and fresh is not None:
         # the refresh's track of the set condition (these kicks, the offsets of now) lost nothing:
         # a loss-free reference for the linear pulses, as a tracked pulse of the set condition is
+        ref_mis, ref = fresh
         tkx, tky = mb.total_kicks(kx, ky, ref_mis)
-        cum = Reach.from_track(kx, ky, jitter.reference.max_offset_per_bpm, None).cum_max
-        mb.tracked_reach = (Reach(tkx, tky, cum), mb.structure_shift(ref_mis) + mb.correction_size(), mb.rebases)
+        mb.tracked_reach = (Reach(tkx, tky, ref.cum_max), mb.structure_shift(ref_mis) + mb.correction_size(),
+                            mb.rebases)
     if mb is not None:
         m_refresh, k_rebase = mb.schedule
         filled = getattr(mb, "filled", None)  # (structure fill count, shift + correction size) of the last check
@@ -336,13 +334,10 @@ class NoiseFreePulses:
         jitter = None
         if self.jitters is not None and beam is not None and beam.longitudinal_changed and not (
                 profile or force_tracking):
-            jitter = self.jitters.get(c)
-            if jitter.due(pulse_index, kx, ky) and jitter.refresh(self.tracker, c, kx, ky, self.static, pulse_index,
-                                                          resolution):
-                # the refresh's own track of the set condition is a loss-free reference for its linear pulses
-                self.cache.remember(c, Reach.from_track(kx, ky, jitter.reference.max_offset_per_bpm, None))
-            if not jitter.covers(jitter.deltas(beam, c)):
-                jitter = None
+            jitter, fresh = self.jitters.prepare(self.tracker, c, beam, kx, ky, lambda: self.static, pulse_index,
+                                                 resolution)
+            if fresh is not None:  # the refresh's own track of c is a loss-free reference for its linear pulses
+                self.cache.remember(c, fresh[1])
         result, final = noise_free_pulse(self.tracker, self.cache, self.static, c, kx, ky,
                                          upto_bpm, n_read, profile, force_tracking, beam, jitter)
         self.cache.keep_pulse(key, result, final)
