@@ -52,6 +52,18 @@ if str(REPO) not in sys.path:
 RATE_HZ = 50.0
 
 
+def keeper(got: dict, cond: threading.Condition):
+    """keep(key): a subscription callback that stores the newest message as got[key] and
+    notifies `cond` (the benches wait on it for their conditions)."""
+    def keep(key):
+        def cb(msg):
+            with cond:
+                got[key] = msg
+                cond.notify_all()
+        return cb
+    return keep
+
+
 def command(exe: str, params: dict, args=()) -> list[str]:
     """`ros2 run clic_vacc <exe> [args] --ros-args -p ...` (test/ros_helpers.py), or
     `python -m clic_vacc_nodes.<exe>` if the colcon install is not built."""
@@ -134,13 +146,7 @@ def _ros(args, workdir: Path, env: dict):
     got = {}
     cond = threading.Condition()
 
-    def keep(key):
-        def cb(msg):
-            with cond:
-                got[key] = msg
-                cond.notify_all()
-        return cb
-
+    keep = keeper(got, cond)
     node.create_subscription(String, cv.TOPIC_SUMMARY, keep("summary"), cv.LATCHED_QOS)
     bpm_sub = node.create_subscription(Float64MultiArray, cv.TOPIC_BPM_Y, keep("bpm"), cv.STREAM_SUB_QOS)
     ex = SingleThreadedExecutor(context=ctx)

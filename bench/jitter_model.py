@@ -51,8 +51,8 @@ def main() -> None:
     m = Machine(load_machine_config(args.machine, **dict(prof, **cut)), seed=args.seed, longitudinal_jitter="derivative")
     iface = InProcessMachine(m)
     iface.set_correctors(dw.kicks_x, dw.kicks_y)
-    err_c, err_e, checked, tracked = [], [], 0, 0
-    check_s = [0.0]
+    err_c, err_e = [], []
+    counts = dict(checked=0, tracked=0, check_s=0.0)  # the checks' own cost is taken out of the wall time
     inner = m.pulse
 
     def pulse(**kw):
@@ -66,17 +66,16 @@ def main() -> None:
                 err_c.append(max(float(np.max(np.abs(truth.centroid_y - p.truth.centroid_y))),
                                  float(np.max(np.abs(truth.centroid_x - p.truth.centroid_x)))))
                 err_e.append(abs(truth.emittance_y / p.truth.emittance_y - 1.0))
-            nonlocal_counts[0] += 1
-            nonlocal_counts[1] += bool(p.tracked)
-            check_s[0] += time.perf_counter() - t
+            counts["checked"] += 1
+            counts["tracked"] += bool(p.tracked)
+            counts["check_s"] += time.perf_counter() - t
         return p
-    nonlocal_counts = [0, 0]
     m.pulse = pulse
     t0 = time.perf_counter()
     run_feedback(iface, CorrectionSettings(method="DW"),
                  FeedbackSettings(every=args.every, averages=2, gain=0.5, max_pulses=args.pulses))
-    wall = time.perf_counter() - t0 - check_s[0]
-    checked, tracked = nonlocal_counts
+    wall = time.perf_counter() - t0 - counts["check_s"]
+    checked, tracked = counts["checked"], counts["tracked"]
     st = m.noise_free.jitters.stats()
     n = iface.pulses_used()
     print(f"machine {args.machine}{' cut at %.3g eV' % args.final_energy if cut else ''}, seed {args.seed}, "
@@ -86,6 +85,10 @@ def main() -> None:
           f"worst measured staleness {st['worst_staleness']:.3e} m")
     print(f"checked {checked} pulses against exact tracks ({tracked} of them were tracked anyway: "
           f"the errors below are of the other {checked - tracked})")
+    if not err_c:
+        print("no checked pulse came from the model (all tracked: kicks never steady long enough); run more pulses")
+        print("jitter_model_error_bpm: nan")
+        return
     ce, ee = np.array(err_c), np.array(err_e)
     print(f"centroid error: max {ce.max():.3e} m, median {np.median(ce):.3e} m (BPM resolution {m.bpm_resolution:.1e} m)")
     print(f"final emittance error: max {ee.max():.2e}, median {np.median(ee):.2e} (relative)")

@@ -90,7 +90,7 @@ REPO = BENCH.parent
 for _p in (str(REPO), str(BENCH)):
     if _p not in sys.path:
         sys.path.insert(0, _p)
-from dw_ros import _spin, command, machine_arguments  # noqa: E402
+from dw_ros import _spin, command, keeper, machine_arguments  # noqa: E402
 
 PULSE_RATE_HZ = 50.0  # CLIC's repetition rate; machine time of pulse n is n / 50 s on both sides
 NOISE_SEED_BASE = 1001  # the in-process runs' BPM-noise seeds: 1001, 1002, ...
@@ -272,12 +272,7 @@ def _ros(args, kicks, workdir: Path, env: dict) -> dict:
                                            float(d[cv.I_SCALE_F]), float(d[cv.I_SCALE_D]))
             cond.notify_all()
 
-    def keep(key):
-        def cb(msg):
-            with cond:
-                got[key] = msg
-                cond.notify_all()
-        return cb
+    keep = keeper(got, cond)
 
     def on_ack(msg):
         doc = json.loads(msg.data)
