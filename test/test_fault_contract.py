@@ -317,6 +317,19 @@ def _assert_no_test_pulse_after(lis, nominal):
     assert not [f for f in got if f.state.bunch_population < 0.5 * nominal], [f.state for f in got]
 
 
+def _assert_feedback_put_back(out, lis, nominal):
+    """A feedback-mode end whose clean-up reached the machine: mode feedback, the pattern off,
+    nothing left and no restore error, the machine at the nominal condition, the readback at
+    the last completed step's kicks, no test pulse after the run."""
+    s = out["summary"]
+    assert s["mode"] == "feedback" and s.get("test_pattern") == "off", s
+    assert not s["left"] and "restore_error" not in s, s
+    st = _state(lis)
+    assert (st.bunch_population, st.energy_offset, st.quad_scale_f, st.quad_scale_d) == (nominal, 0.0, 1.0, 1.0), st
+    _assert_kicks_of_last_step(out, lis)
+    _assert_no_test_pulse_after(lis, nominal)
+
+
 def _steps(n):
     def wait(dw, lis):
         lis.wait_for(lambda: len(lis.snapshot(cv.TOPIC_PROGRESS)) >= n or dw.poll() is not None, 180,
@@ -366,12 +379,7 @@ def test_feedback_the_machine_lost_exits_4_with_the_pattern_off(machine):
         out = run_corrector(machine, dict(FEEDBACK, timeout_s=4.0), during=stall)
         s = out["summary"]
         assert out["rc"] == 4 and s["status"] == "machine_lost", out["log"][-4000:]
-        assert s["mode"] == "feedback" and s.get("test_pattern") == "off", s
-        assert not s["left"] and "restore_error" not in s, s
-        st = _state(lis)
-        assert (st.bunch_population, st.energy_offset, st.quad_scale_f, st.quad_scale_d) == (nominal, 0.0, 1.0, 1.0), st
-        _assert_kicks_of_last_step(out, lis)
-        _assert_no_test_pulse_after(lis, nominal)
+        _assert_feedback_put_back(out, lis, nominal)
     finally:
         if stalled:
             os.kill(proc.pid, signal.SIGCONT)
@@ -420,16 +428,11 @@ def test_feedback_a_machine_pulsing_too_rarely_times_out_exit_3_with_the_pattern
         assert "timed out after" in s["error"] and "the machine is running" in s["error"], s["error"]
         # the pulses it names arrived in the wait (none when the rate fell before it began)
         assert all(int(a) <= int(b) for a, b in re.findall(r"pulses (\d+)\.\.(\d+) arrived", s["error"])), s["error"]
-        assert s["mode"] == "feedback" and s.get("test_pattern") == "off", s
         assert all(p["mode"] == "feedback" for p in out["progress"]) and len(out["progress"]) >= 3
-        assert not s["left"] and "restore_error" not in s, s
         done = _settings(s, "restored") | _settings(s, "unchanged")
         assert set(done) == {"kicks_x", "kicks_y", "bunch_population", "energy_offset", "energy_offset_mode",
                              "quad_scaling"}, done
-        st = _state(lis)
-        assert (st.bunch_population, st.energy_offset, st.quad_scale_f, st.quad_scale_d) == (nominal, 0.0, 1.0, 1.0), st
-        _assert_kicks_of_last_step(out, lis)
-        _assert_no_test_pulse_after(lis, nominal)
+        _assert_feedback_put_back(out, lis, nominal)
     finally:
         if slowed:
             _set_parameters(lis, "linac_sim", rate_hz=slowed["rate_hz"])
