@@ -99,9 +99,77 @@ def test_one_to_one_holds_the_orbit_of_a_drifting_machine(tmp_path):
     assert np.mean(zero[-3:]) < free[0]  # toward zero: below the corrected machine's readings (its BPM offsets)
 
 
+def _short_machine(**over):
+    cfg = load_machine_config("A", **dict(SHORT, **over))
+    return Machine(cfg, seed=1, noise_seed=7)
+
+
+def _model_responses(iface, method="DW"):
+    from clic_vacc.correction.feedback import measure_responses
+
+    s = CorrectionSettings(method=method, response="model")
+    conds = Strategy.parse("DW-golden:10").conditions(iface.layout.bpm_resolution, s)
+    return measure_responses(iface, s, conds)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_golden_line_holds_the_golden_orbit_of_a_drifting_machine():
+    """ATL 1e-13 m^2/(s m) (a test scenario), no other error, 40 s: the free machine's readings leave
+    the golden orbit by about 17 um rms; the whole-line feedback keeps them within a fifth of that.
+    What is left is its lag: the free drift grows by about 17 um sqrt(0.2 s / 40 s) = 1.2 um per
+    10-pulse step, and at gain 0.5 the feedback trails it by about two steps (measured 2.2 um)."""
+    devs = {}
+    for name in ("none", "golden-line"):
+        iface = InProcessMachine(_short_machine(ground_motion_atl=1e-13))
+        resp = _model_responses(iface)
+        g = iface.acquire(100)
+        run = run_strategy(iface, Strategy.parse(name), 2000, responses=resp, golden=(g.x, g.y))
+        u = iface.acquire(50)
+        devs[name] = float(np.sqrt(np.mean((u.y - g.y) ** 2)))
+        if name == "golden-line":
+            assert run.line_steps == 200 and run.steps == 0
+    assert devs["golden-line"] < 0.2 * devs["none"], devs
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_dw_golden_closes_its_window_step_downstream():
+    """One DW window step on the misaligned static machine (20 cycles averaged, so only one step in the
+    run): alone (DW-feedback) its kick change runs on downstream of the window as an oscillation; beside
+    the line feedback (DW-golden) the orbit downstream of the window's correctors is brought back to the
+    golden orbit (to a tenth), while inside the span it moves to the step's new orbit."""
+    from clic_vacc.correction.solver import windows_for
+
+    moved = {}
+    for name in ("DW-feedback:10", "DW-golden:10"):
+        iface = InProcessMachine(_short_machine())
+        resp = _model_responses(iface)
+        g = iface.acquire(100)
+        strategy = Strategy.parse(name, averages=20)
+        span = 10 * 2 * 20  # pulses until the first window step
+        run = run_strategy(iface, strategy, span + (300 if name == "DW-golden:10" else 0), responses=resp,
+                           golden=(g.x, g.y))
+        assert run.steps == 1
+        u = iface.acquire(100)
+        lay = iface.layout
+        corr, _ = windows_for(lay, strategy.correction_settings())[0]
+        after = lay.corrector_s[corr[-1] + 1]
+        down = np.asarray(lay.bpm_s) > after + 1.0
+        inside = (np.asarray(lay.bpm_s) > lay.corrector_s[corr[0]]) & (np.asarray(lay.bpm_s) < after)
+        moved[name] = (float(np.sqrt(np.mean((u.y - g.y)[down] ** 2))), float(np.sqrt(np.mean((u.y - g.y)[inside] ** 2))))
+    free_down, free_in = moved["DW-feedback:10"]
+    line_down, line_in = moved["DW-golden:10"]
+    assert free_down > 1e-6, moved  # the step is a real change (um), not noise
+    assert line_down < 0.1 * free_down, moved
+    assert line_in > 0.3 * free_in, moved  # the step itself is kept
+
+
 @pytest.mark.parametrize("strategies, duration, sample, message", [
     (["nonsense"], 60.0, 10.0, "unknown strategy 'nonsense'"),
     (["DW-feedback:1"], 60.0, 10.0, "must be an integer >= 2"),
+    (["DW-golden:1"], 60.0, 10.0, "must be an integer >= 2"),
+    (["golden-line:1"], 60.0, 10.0, "must be an integer >= 2"),
     (["DW-feedback:0"], 60.0, 10.0, "must be an integer >= 2"),
     (["DFS-online:-5"], 60.0, 10.0, "must be an integer >= 2"),
     (["DW-feedback:2.5"], 60.0, 10.0, "must be an integer"),
@@ -147,10 +215,12 @@ def test_the_key_sees_what_a_strategy_runs(monkeypatch):
 
 
 def test_strategy_names_round_trip_and_fractions():
-    for text in STRATEGIES + ["one-to-one:20", "periodic-DW:1800"]:
+    for text in STRATEGIES + ["one-to-one:20", "periodic-DW:1800", "golden-line", "golden-line:5", "DW-golden:50"]:
         assert Strategy.parse(Strategy.parse(text).name) == Strategy.parse(text)
     assert Strategy.parse("DW-feedback:200").nominal_test_fraction == pytest.approx(1 / 200)
     assert Strategy.parse("periodic-DW:600").nominal_test_fraction == 0.0
+    assert Strategy.parse("DW-golden:50").nominal_test_fraction == pytest.approx(1 / 50)
+    assert Strategy.parse("golden-line").nominal_test_fraction == 0.0 and Strategy.parse("golden-line").pulses == 10
     t = OperationTask("A", 1, "DW-feedback:10", 60.0)
     assert t.key != OperationTask("A", 1, "DW-feedback:50", 60.0).key  # the resume key sees the strategy
     assert t.key != OperationTask("A", 2, "DW-feedback:10", 60.0).key

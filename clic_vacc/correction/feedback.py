@@ -53,7 +53,13 @@ class FeedbackSettings:
     (iface, conditions) -> {BeamCondition: (R_x, R_y)} of full-line matrices [m/rad];
     max_pulses: stop after this many pulses of the feedback loop (the start-up's not counted);
     golden: (x, y) nominal readings [m] the trajectory term steers toward (a reference
-    orbit, e.g. the corrected machine's), None: toward zero, as the procedure."""
+    orbit, e.g. the corrected machine's), None: toward zero, as the procedure;
+    line_every: if set, a whole-line orbit feedback runs beside the window steps: every
+    `line_every` pulses it steers all nominal readings toward the golden orbit (`golden`,
+    or zero) with one full-line solve, gain `line_gain`; each window step of a difference
+    method then moves the golden orbit by its own predicted change, only at the BPMs of
+    its correctors' span, so the line feedback closes the step's orbit change downstream
+    of the window instead of letting it run along the rest of the linac."""
 
     every: int = 10
     averages: int = 4
@@ -61,6 +67,8 @@ class FeedbackSettings:
     responses_from: object = "measured"
     max_pulses: int | None = None
     golden: object = None
+    line_every: int | None = None
+    line_gain: float = 0.5
 
     def __post_init__(self):
         if int(self.every) < 2:
@@ -74,6 +82,11 @@ class FeedbackSettings:
         if self.golden is not None and (len(self.golden) != 2 or np.ndim(self.golden[0]) != 1
                                         or np.ndim(self.golden[1]) != 1):
             raise ValueError("feedback: golden must be (x, y), one reading per BPM each [m]")
+        if self.line_every is not None and (isinstance(self.line_every, bool) or int(self.line_every) != self.line_every
+                                            or self.line_every < 1):
+            raise ValueError("feedback: line_every must be a whole number of pulses >= 1")
+        if not 0.0 < float(self.line_gain) <= 1.0:
+            raise ValueError("feedback: line_gain must be in (0, 1]")
 
 
 @dataclass
@@ -83,6 +96,7 @@ class FeedbackResult:
     steps: list = field(default_factory=list)  # one dict per window step
     pulses_used: int = 0
     response_pulses: int = 0  # dedicated pulses of the start-up response measurement
+    line_steps: int = 0  # steps of the whole-line orbit feedback (FeedbackSettings.line_every)
     stopped: bool = False
     beam: dict = field(default_factory=dict)  # the interface's beam account at the end
 
@@ -149,63 +163,15 @@ def _run(iface, settings, fb, stop, progress) -> FeedbackResult:
     if terms:  # one-to-one reads the nominal pulses only: no pattern
         iface.set_test_pattern(pattern_of(fb.every, [c for c, _ in terms]))
     p_loop = iface.pulses_used()  # max_pulses counts the feedback's own pulses, after the start-up
-    wins = windows_for(lay, settings)
-    limit = lay.corrector_limit
-    span = int(fb.every) * max(len(terms), 1) * int(fb.averages)
-    nominal_pop = lay.nominal_population
-    step = 0
+
+    def done() -> bool:
+        return fb.max_pulses is not None and iface.pulses_used() - p_loop >= fb.max_pulses
+
+    loop = _line_loop if fb.line_every is not None else _window_loop
     ok = False
     try:
-        while not (stop is not None and stop()):
-            if fb.max_pulses is not None and iface.pulses_used() - p_loop >= fb.max_pulses:
-                break
-            groups = iface.acquire_by_state(span)
-            rev = max(st.corrector_revision for st in groups)
-            current = {st: a for st, a in groups.items() if st.corrector_revision == rev}
-            reads: dict[BeamCondition, Acquisition] = {}
-            for c in conds:
-                for st, a in current.items():
-                    if _matches(st, c, nominal_pop):
-                        reads[c] = a
-            if len(reads) < len(conds):  # a condition missed in this span (too short): read on
-                continue
-            w = step % len(wins)
-            corr, bpms = wins[w]
-            local = settings.at(float(lay.corrector_s[corr[0]]))
-            u0 = reads[NOMINAL]
-            skipped = []
-            for plane, k in (("x", kx), ("y", ky)):
-                if plane not in local.planes:
-                    continue
-                r0 = resp[NOMINAL][0 if plane == "x" else 1][:, corr]
-                u = u0.x if plane == "x" else u0.y
-                u_abs = u  # the trajectory term's reading: toward the golden orbit if given, else zero
-                if fb.golden is not None:  # the difference terms are unchanged
-                    u_abs = u - np.asarray(fb.golden[0 if plane == "x" else 1], dtype=float)
-                blocks = [(r0[bpms], u_abs[bpms], local.weight_abs)]
-                for c, w_t in terms:
-                    rc = resp[c][0 if plane == "x" else 1][:, corr]
-                    ut = reads[c].x if plane == "x" else reads[c].y
-                    blocks.append(((rc - r0)[bpms], (ut - u)[bpms], w_t))
-                bounds = None
-                if local.bounded:
-                    bounds = ((-limit - k[corr]) / fb.gain, (limit - k[corr]) / fb.gain)
-                try:
-                    dk = solve_window(blocks, local.svd_cut, local.tikhonov, bounds)
-                except NoValidReadings:
-                    skipped.append(plane)
-                    continue
-                k[corr] = np.clip(k[corr] + fb.gain * dk, -limit, limit)
-            iface.set_correctors(x=kx, y=ky)
-            entry = dict(step=step, window=w, first_corrector=int(corr[0]), last_corrector=int(corr[-1]),
-                         pulses_used=iface.pulses_used(), revision=rev,
-                         rms_nominal_y=float(np.sqrt(np.nanmean(u0.y[bpms] ** 2))), skipped_planes="".join(skipped))
-            result.steps.append(entry)
-            if progress is not None:
-                progress(dict(entry, kicks_x=kx.copy(), kicks_y=ky.copy()))
-            step += 1
-        else:
-            result.stopped = True
+        result.stopped = loop(iface, settings, fb, terms, resp, result, lambda: stop is not None and stop(), done,
+                              progress)
         ok = True
     finally:
         try:
@@ -221,4 +187,181 @@ def _run(iface, settings, fb, stop, progress) -> FeedbackResult:
     return result
 
 
-__all__ = ["FeedbackResult", "FeedbackSettings", "RESPONSES", "measure_responses", "pattern_of", "run_feedback"]
+def _window_loop(iface, settings, fb, terms, resp, result, stopped, done, progress) -> bool:
+    """Window steps alone: each acquires one span of pulses, reads every condition under the
+    current kicks and steps one window. Returns True if stopped by stop(), False at max_pulses."""
+    lay = iface.layout
+    conds = [NOMINAL] + [c for c, _ in terms]
+    wins = windows_for(lay, settings)
+    kx, ky = result.kicks_x, result.kicks_y
+    span = int(fb.every) * max(len(terms), 1) * int(fb.averages)
+    nominal_pop = lay.nominal_population
+    step = 0
+    while not stopped():
+        if done():
+            return False
+        groups = iface.acquire_by_state(span)
+        rev = max(st.corrector_revision for st in groups)
+        current = {st: a for st, a in groups.items() if st.corrector_revision == rev}
+        reads: dict[BeamCondition, Acquisition] = {}
+        for c in conds:
+            for st, a in current.items():
+                if _matches(st, c, nominal_pop):
+                    reads[c] = a
+        if len(reads) < len(conds):  # a condition missed in this span (too short): read on
+            continue
+        w = step % len(wins)
+        corr, bpms = wins[w]
+        u0 = reads[NOMINAL]
+        skipped = _window_step(settings, lay, resp, terms, wins[w], (u0.x, u0.y),
+                               {c: (reads[c].x - u0.x, reads[c].y - u0.y) for c, _ in terms},
+                               (kx, ky), fb.gain, fb.golden)
+        iface.set_correctors(x=kx, y=ky)
+        entry = dict(step=step, window=w, first_corrector=int(corr[0]), last_corrector=int(corr[-1]),
+                     pulses_used=iface.pulses_used(), revision=rev,
+                     rms_nominal_y=float(np.sqrt(np.nanmean(u0.y[bpms] ** 2))), skipped_planes=skipped)
+        result.steps.append(entry)
+        if progress is not None:
+            progress(dict(entry, kicks_x=kx.copy(), kicks_y=ky.copy()))
+        step += 1
+    return True
+
+
+def _window_step(settings, lay, resp, terms, window, nominal, diffs, kicks, gain, golden) -> str:
+    """One window's step: solve the method's least squares on the window's readings and apply
+    gain times the kick change to `kicks` (x, y; in place). nominal: (x, y) nominal readings [m];
+    diffs: {condition: (x, y) test minus nominal readings}; golden: the trajectory term's target
+    (None: zero). Returns the planes skipped for want of a valid reading."""
+    corr, bpms = window
+    local = settings.at(float(lay.corrector_s[corr[0]]))
+    limit = lay.corrector_limit
+    skipped = []
+    for p, plane in enumerate("xy"):
+        if plane not in local.planes:
+            continue
+        k = kicks[p]
+        r0 = resp[NOMINAL][p][:, corr]
+        u_abs = nominal[p]  # the trajectory term's reading: toward the golden orbit if given, else zero
+        if golden is not None:  # the difference terms are unchanged
+            u_abs = nominal[p] - np.asarray(golden[p], dtype=float)
+        blocks = [(r0[bpms], u_abs[bpms], local.weight_abs)]
+        for c, w_t in terms:
+            rc = resp[c][p][:, corr]
+            blocks.append(((rc - r0)[bpms], diffs[c][p][bpms], w_t))
+        bounds = None
+        if local.bounded:
+            bounds = ((-limit - k[corr]) / gain, (limit - k[corr]) / gain)
+        try:
+            dk = solve_window(blocks, local.svd_cut, local.tikhonov, bounds)
+        except NoValidReadings:
+            skipped.append(plane)
+            continue
+        k[corr] = np.clip(k[corr] + gain * dk, -limit, limit)
+    return "".join(skipped)
+
+
+def line_inverse(response: np.ndarray, svd_cut: float) -> np.ndarray:
+    """Pseudo-inverse (n_correctors, n_bpms) of a full-line response [rad/m], singular values
+    below svd_cut * s_max dropped (the procedure's cut: the weak modes are mostly noise)."""
+    u, s, vt = np.linalg.svd(np.asarray(response, dtype=float), full_matrices=False)
+    keep = s > svd_cut * s[0] if s.size and s[0] > 0 else np.zeros(s.size, bool)
+    inv = np.zeros_like(s)
+    inv[keep] = 1.0 / s[keep]
+    return np.ascontiguousarray((vt.T * inv) @ u.T)
+
+
+def _classify(st: MachineState, conds: list[BeamCondition], nominal_population: float):
+    for c in conds:
+        if _matches(st, c, nominal_population):
+            return c
+    return None
+
+
+def _line_loop(iface, settings, fb, terms, resp, result, stopped, done, progress) -> bool:
+    """The feedback with the whole-line orbit feedback beside it (FeedbackSettings.line_every).
+
+    Every line_every pulses: the nominal pulses of the current kicks are averaged and every
+    corrector moves by -line_gain P (u - golden) (P: line_inverse of the nominal response).
+    The test pulses are paired with the nominal pulses of the same kicks (same corrector
+    revision), and their differences summed until every test beam has `averages` pulses; then
+    one window step (the same solve as without the line feedback, trajectory term toward
+    zero as the procedure's), and the golden orbit moves by the step's predicted orbit change
+    R0 dk at the BPMs between the window's first corrector and the corrector after its last.
+    Downstream the golden orbit stays, so the line feedback closes the step there."""
+    lay = iface.layout
+    limit = lay.corrector_limit
+    wins = windows_for(lay, settings)
+    kx, ky = result.kicks_x, result.kicks_y
+    conds = [NOMINAL] + [c for c, _ in terms]
+    tests = [c for c, _ in terms]
+    planes = [p for p, plane in enumerate("xy") if plane in settings.planes]
+    inverse = {p: line_inverse(resp[NOMINAL][p], settings.svd_cut) for p in planes}
+    n_bpm = lay.n_bpms
+    target = [np.zeros(n_bpm), np.zeros(n_bpm)] if fb.golden is None else \
+        [np.asarray(fb.golden[p], dtype=float).copy() for p in (0, 1)]
+    cs, bs = np.asarray(lay.corrector_s, dtype=float), np.asarray(lay.bpm_s, dtype=float)
+    nominal_pop = lay.nominal_population
+    sums = {c: [np.zeros(n_bpm), np.zeros(n_bpm)] for c in tests}  # summed test - nominal differences
+    counts = {c: 0 for c in tests}
+    nom_sum, nom_n = [np.zeros(n_bpm), np.zeros(n_bpm)], 0
+    step = 0
+    while not stopped():
+        if done():
+            return False
+        groups = iface.acquire_by_state(int(fb.line_every))
+        nominal = {st.corrector_revision: a for st, a in groups.items()
+                   if _classify(st, conds, nominal_pop) is NOMINAL}
+        for st, a in groups.items():
+            c = _classify(st, conds, nominal_pop)
+            if c is None or c is NOMINAL or st.corrector_revision not in nominal:
+                continue  # another state, or no nominal pulse of the same kicks to pair with
+            ref = nominal[st.corrector_revision]
+            for p, (ut, u) in enumerate(((a.x, ref.x), (a.y, ref.y))):
+                sums[c][p] += a.n_pulses * (ut - u)
+            counts[c] += a.n_pulses
+        if not nominal:
+            continue
+        rev = max(nominal)
+        u0 = nominal[rev]
+        if tests:
+            for p, u in enumerate((u0.x, u0.y)):
+                nom_sum[p] += u0.n_pulses * u
+            nom_n += u0.n_pulses
+        kicks = (kx, ky)
+        for p in planes:  # the line orbit step, from the readings of the current kicks
+            dev = np.nan_to_num((u0.x, u0.y)[p] - target[p], nan=0.0)
+            kicks[p][:] = np.clip(kicks[p] - fb.line_gain * (inverse[p] @ dev), -limit, limit)
+        result.line_steps += 1
+        if tests and wins and all(counts[c] >= int(fb.averages) for c in tests):
+            w = step % len(wins)
+            corr, bpms = wins[w]
+            before = (kx.copy(), ky.copy())
+            nominal_avg = (nom_sum[0] / nom_n, nom_sum[1] / nom_n)
+            diffs = {c: (sums[c][0] / counts[c], sums[c][1] / counts[c]) for c in tests}
+            skipped = _window_step(settings, lay, resp, terms, wins[w], nominal_avg, diffs, kicks, fb.gain, None)
+            after = cs[corr[-1] + 1] if corr[-1] + 1 < cs.size else np.inf
+            inside = (bs > cs[corr[0]]) & (bs < after)
+            for p in (0, 1):
+                target[p][inside] += (resp[NOMINAL][p][:, corr] @ (kicks[p][corr] - before[p][corr]))[inside]
+            entry = dict(step=step, window=w, first_corrector=int(corr[0]), last_corrector=int(corr[-1]),
+                         pulses_used=iface.pulses_used(), revision=rev,
+                         rms_nominal_y=float(np.sqrt(np.nanmean(nominal_avg[1][bpms] ** 2))),
+                         skipped_planes=skipped, line_steps=result.line_steps)
+            result.steps.append(entry)
+            for c in tests:
+                sums[c][0][:] = 0.0
+                sums[c][1][:] = 0.0
+                counts[c] = 0
+            nom_sum[0][:] = 0.0
+            nom_sum[1][:] = 0.0
+            nom_n = 0
+            step += 1
+            iface.set_correctors(x=kx, y=ky)
+            if progress is not None:
+                progress(dict(entry, kicks_x=kx.copy(), kicks_y=ky.copy()))
+        else:
+            iface.set_correctors(x=kx, y=ky)
+    return True
+
+
+__all__ = ["FeedbackResult", "FeedbackSettings", "RESPONSES", "line_inverse", "measure_responses", "pattern_of", "run_feedback"]

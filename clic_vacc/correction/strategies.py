@@ -22,6 +22,20 @@ reads their names):
   orbit (`golden`, the nominal readings of the corrected machine, measured
   before the run) instead of zero: the orbit feedback of a machine in
   operation, which keeps the orbit the beam-based alignment established.
+* ``golden-line[:N]``: the golden orbit held on the whole line: every N pulses
+  (default 10, 0.2 s) the nominal readings are averaged and every corrector
+  moves by `gain` times one full-line least-squares solve toward the golden
+  orbit (FeedbackSettings.line_every). The windowed orbit feedbacks above take
+  one window per step, so on full A (76 windows) a window is corrected once
+  in 76 s, slower than the quiet site's ground motion spoils the machine
+  (about 10 s, docs/operation.md); this one corrects the whole line 5 times a second.
+* ``DW-golden:k``: the interleaved DW feedback at 1/k beside the golden-line
+  feedback (its N = 10, gain 0.5). Each DW window step moves the golden orbit
+  by the step's predicted change at the BPMs of its correctors' span only, so
+  the line feedback closes the step downstream of the window. Without that a
+  window step's kick change runs as an oscillation along the whole rest of the
+  linac until the sweep reaches it (DW-feedback on the static full A: 5.3e-8
+  to about 8e-7 in the first 10 s, docs/operation.md).
 * ``periodic-DW:T``: every T s of machine time a full dedicated DW procedure
   (correction.loop.run_correction, its responses measured anew), nominal
   pulses in between. Every pulse of the procedure is dedicated beam time,
@@ -52,14 +66,17 @@ from .feedback import FeedbackSettings, run_feedback
 from .loop import run_correction
 from .settings import NOMINAL, CorrectionSettings
 
-KINDS = ("none", "one-to-one", "golden-orbit", "periodic-DW", "DW-feedback", "DFS-online")
+KINDS = ("none", "one-to-one", "golden-orbit", "golden-line", "periodic-DW", "DW-feedback", "DW-golden", "DFS-online")
 DFS_ONLINE_DELTA = 1e-3  # per-mille energy change of the test beam (Pfingstner et al. 2017)
 ONE_TO_ONE_PULSES = 50  # nominal pulses averaged per one-to-one step (1 s at 50 Hz)
-ORBIT = ("one-to-one", "golden-orbit")  # the orbit feedbacks (nominal pulses only)
+ORBIT = ("one-to-one", "golden-orbit")  # the windowed orbit feedbacks (nominal pulses only)
+LINE_PULSES = 10  # pulses per step of the whole-line golden-orbit feedback (0.2 s at 50 Hz)
+LINE_GAIN = 0.5  # its gain beside DW (golden-line: the strategy's gain), the orbit feedbacks' gain
+PATTERNED = ("DW-feedback", "DW-golden", "DFS-online")  # a test pulse every k
 CHUNK = 500  # nominal pulses per acquisition between corrections (memory only)
 # the name of each kind's parameter (error messages)
-_PARAM = {"one-to-one": "pulses", "golden-orbit": "pulses", "periodic-DW": "period_s", "DW-feedback": "every",
-          "DFS-online": "every"}
+_PARAM = {"one-to-one": "pulses", "golden-orbit": "pulses", "golden-line": "pulses", "periodic-DW": "period_s",
+          "DW-feedback": "every", "DW-golden": "every", "DFS-online": "every"}
 
 
 class StrategyError(ValueError):
@@ -85,15 +102,16 @@ class Strategy:
     def __post_init__(self):
         if self.kind not in KINDS:
             raise StrategyError(f"unknown strategy {self.kind!r}; known: {', '.join(KINDS)} "
-                                "(periodic-DW:T [s], DW-feedback:k, DFS-online:k, one-to-one[:N], golden-orbit[:N])")
-        if self.kind in ("DW-feedback", "DFS-online"):
+                                "(periodic-DW:T [s], DW-feedback:k, DW-golden:k, DFS-online:k, one-to-one[:N], golden-orbit[:N], "
+                                "golden-line[:N])")
+        if self.kind in PATTERNED:
             if self.every is None or isinstance(self.every, bool) or int(self.every) != self.every or self.every < 2:
                 raise StrategyError(f"{self.kind}: k (a test pulse every k pulses) must be an integer >= 2, "
                                     f"got {self.every!r} (k = 1 would leave no luminosity pulse)")
         if self.kind == "periodic-DW":
             if self.period_s is None or not math.isfinite(self.period_s) or self.period_s <= 0:
                 raise StrategyError(f"periodic-DW: the period T must be > 0 s, got {self.period_s!r}")
-        if self.kind in ORBIT and (self.pulses is None or int(self.pulses) != self.pulses or self.pulses < 2):
+        if self.kind in ORBIT + ("golden-line",) and (self.pulses is None or int(self.pulses) != self.pulses or self.pulses < 2):
             raise StrategyError(f"{self.kind}: nominal pulses per step must be an integer >= 2, got {self.pulses!r}")
         if not (isinstance(self.gain, (int, float)) and 0.0 < self.gain <= 1.0):
             raise StrategyError(f"{self.kind}: gain must be in (0, 1], got {self.gain!r}")
@@ -116,6 +134,8 @@ class Strategy:
             return cls(kind, **options)
         if kind in ORBIT and not sep:
             return cls(kind, pulses=ONE_TO_ONE_PULSES, **options)
+        if kind == "golden-line" and not sep:
+            return cls(kind, pulses=LINE_PULSES, **options)
         if not sep or not arg:
             raise StrategyError(f"strategy {kind!r} needs its parameter: {kind}:<{_PARAM[kind]}>")
         try:
@@ -126,7 +146,7 @@ class Strategy:
             return cls(kind, period_s=value, **options)
         if not value.is_integer():
             raise StrategyError(f"strategy {kind!r}: {_PARAM[kind]} must be an integer, got {arg!r}")
-        if kind in ORBIT:
+        if kind in ORBIT + ("golden-line",):
             return cls(kind, pulses=int(value), **options)
         return cls(kind, every=int(value), **options)
 
@@ -137,6 +157,8 @@ class Strategy:
             return "none"
         if self.kind in ORBIT:
             return self.kind if self.pulses == ONE_TO_ONE_PULSES else f"{self.kind}:{self.pulses}"
+        if self.kind == "golden-line":
+            return self.kind if self.pulses == LINE_PULSES else f"{self.kind}:{self.pulses}"
         if self.kind == "periodic-DW":
             return f"periodic-DW:{self.period_s:g}"
         return f"{self.kind}:{self.every}"
@@ -144,15 +166,15 @@ class Strategy:
     @property
     def nominal_test_fraction(self) -> float:
         """The pattern's share of the beam (1/k for the feedbacks, else 0) [1]."""
-        return 1.0 / self.every if self.kind in ("DW-feedback", "DFS-online") else 0.0
+        return 1.0 / self.every if self.kind in PATTERNED else 0.0
 
     def correction_settings(self, dw: CorrectionSettings | None = None) -> CorrectionSettings | None:
         """The correction settings the strategy runs (None for 'none'): DW (periodic-DW,
         DW-feedback; `dw`, default the seed's set-up), one-to-one, or DFS at a per-mille offset."""
         dw = dw if dw is not None else CorrectionSettings(method="DW")
-        if self.kind in ("periodic-DW", "DW-feedback"):
+        if self.kind in ("periodic-DW", "DW-feedback", "DW-golden"):
             return dw
-        if self.kind in ORBIT:
+        if self.kind in ORBIT + ("golden-line",):
             return dataclasses.replace(dw, method="one-to-one", schedule=[])
         if self.kind == "DFS-online":
             # the procedure's weights, as every strategy (docs/operation.md, the pilot: with the weight 100
@@ -183,6 +205,7 @@ class StrategyRun:
     dedicated_pulses: int = 0
     procedures: int = 0
     steps: int = 0
+    line_steps: int = 0  # steps of the whole-line orbit feedback (golden-line, DW-golden)
     pulses: int = 0
     beam: dict = field(default_factory=dict)  # the interface's beam account at the end
 
@@ -241,12 +264,21 @@ def run_strategy(iface: MachineInterface, strategy: Strategy, duration_pulses: i
         missing = [c for c in need if c not in responses]
         if missing:
             raise KeyError(f"{strategy.name}: no response given for condition(s) {missing}")
+        if kind in ("golden-orbit", "golden-line", "DW-golden") and golden is None:
+            raise StrategyError(f"{kind}: give the golden orbit (the corrected machine's readings)")
         if kind in ORBIT:
-            if kind == "golden-orbit" and golden is None:
-                raise StrategyError("golden-orbit: give the golden orbit (the corrected machine's readings)")
             fb = FeedbackSettings(every=int(strategy.pulses), averages=1, gain=strategy.gain,
                                   responses_from=lambda _iface, conds: {c: responses[c] for c in conds},
                                   max_pulses=end - p0, golden=golden if kind == "golden-orbit" else None)
+        elif kind == "golden-line":
+            fb = FeedbackSettings(line_every=int(strategy.pulses), line_gain=strategy.gain, golden=golden,
+                                  responses_from=lambda _iface, conds: {c: responses[c] for c in conds},
+                                  max_pulses=end - p0)
+        elif kind == "DW-golden":
+            fb = FeedbackSettings(every=int(strategy.every), averages=int(strategy.averages), gain=strategy.gain,
+                                  line_every=LINE_PULSES, line_gain=LINE_GAIN, golden=golden,
+                                  responses_from=lambda _iface, conds: {c: responses[c] for c in conds},
+                                  max_pulses=end - p0)
         else:
             fb = FeedbackSettings(every=int(strategy.every), averages=int(strategy.averages), gain=strategy.gain,
                                   responses_from=lambda _iface, conds: {c: responses[c] for c in conds},
@@ -256,11 +288,13 @@ def run_strategy(iface: MachineInterface, strategy: Strategy, duration_pulses: i
             run.steps += 1
             if progress is not None:
                 progress(entry)
-        run_feedback(iface, settings, fb, progress=step)
+        res = run_feedback(iface, settings, fb, progress=step)
+        run.line_steps = res.line_steps
     run.pulses = iface.pulses_used() - p0
     run.beam = iface.beam_account()
     return run
 
 
-__all__ = ["CHUNK", "DFS_ONLINE_DELTA", "KINDS", "ONE_TO_ONE_PULSES", "ORBIT", "Strategy", "StrategyError", "StrategyRun",
+__all__ = ["CHUNK", "DFS_ONLINE_DELTA", "KINDS", "LINE_GAIN", "LINE_PULSES", "ONE_TO_ONE_PULSES", "ORBIT",
+           "PATTERNED", "Strategy", "StrategyError", "StrategyRun",
            "run_strategy"]

@@ -60,7 +60,7 @@ from ..control.in_process import InProcessMachine
 from ..correction.feedback import measure_responses
 from ..correction.loop import run_correction
 from ..correction.settings import NOMINAL, BeamCondition, CorrectionSettings
-from ..correction.strategies import Strategy, StrategyError, StrategyRun, run_strategy
+from ..correction.strategies import KINDS, Strategy, StrategyError, StrategyRun, run_strategy
 from ..engine.config import load_machine_config
 from ..engine.ground_motion import PULSE_RATE
 from ..engine.machine import Machine
@@ -372,6 +372,7 @@ def run_operation_task(task: OperationTask | dict, cache_dir: str | None = None)
                 pulses=total, delivered=obs.delivered, test_pulses=obs.tests, lost_pulses=obs.lost,
                 test_fraction=obs.tests / total if total else None,
                 dedicated_pulses=run.dedicated_pulses, procedures=run.procedures, steps=run.steps,
+                line_steps=run.line_steps,
                 pulses_run=run.pulses, beam=run.beam, samples=obs.samples,
                 jitter_model=None if m.noise_free.jitters is None else m.noise_free.jitters.stats(),
                 wall_s=time.perf_counter() - t0, wall_static_s=t1 - t0, wall_run_s=time.perf_counter() - t1)
@@ -440,8 +441,7 @@ def summarize_operation(results: list[dict]) -> list[dict]:
                          test_fraction=float(np.mean([r["test_fraction"] or 0.0 for r in rs])),
                          errors=sum(1 for r in rs if r.get("error")),
                          wall_run_s=float(np.median([r["wall_run_s"] for r in rs]))))
-    order = {k: i for i, k in enumerate(("none", "one-to-one", "golden-orbit", "periodic-DW", "DW-feedback",
-                                         "DFS-online"))}
+    order = {k: i for i, k in enumerate(KINDS)}
     rows.sort(key=lambda r: (r["machine"], r["duration_s"], r["profile"], order.get(r["kind"], 9), r["test_fraction"]))
     return rows
 
