@@ -285,3 +285,30 @@ def test_study_resume_keys_leave_zero_operation_parameters_out():
     assert not set(OPERATION_KEYS) & set(static) and static["iris_radius"] == 2.6e-3
     moving = machine_parameters("A", {"ground_motion_atl": 1e-18})
     assert moving["ground_motion_atl"] == 1e-18 and set(moving) - set(static) == {"ground_motion_atl"}
+
+
+def test_offset_jittered_pulses_of_a_moving_machine_are_linear_and_exact(monkeypatch):
+    """Incoming position and angle jitter (0.1 sigma) on a quiet-site moving machine: the offset
+    bunches are linear in their offset, so they come from the moving base (a tracked one that lost
+    nothing is the next pulses' loss-free reference), and every reading agrees with the same pulse
+    tracked exactly (same seeds, same noise) to 1 % of the 100 nm resolution. The structure
+    correction is refreshed every pulse here: a refresh fills the structures, which draws the
+    bridges' random numbers, so two machines that fill on different schedules see different motion
+    after the first fill and could not be compared pulse by pulse (docs/operation.md)."""
+    from clic_vacc.engine import moving_base
+
+    monkeypatch.setattr(moving_base, "refresh_schedule", lambda *a, **k: (1, 10 ** 9))
+    cfg = load_machine_config("A", final_energy=20e9, ground_motion_atl=1e-18, incoming_jitter_position=0.1,
+                              incoming_jitter_angle=0.1)
+    lin = Machine(cfg, seed=1, noise_seed=3, bpm_resolution=1e-7)
+    exact = Machine(cfg, seed=1, noise_seed=3, bpm_resolution=1e-7)
+    n, tracked, worst, orbits = 200, 0, 0.0, []
+    for _ in range(n):
+        a, b = lin.pulse(), exact.pulse(force_tracking=True)
+        assert b.tracked
+        tracked += a.tracked
+        worst = max(worst, float(np.max(np.abs(a.bpm_x - b.bpm_x))), float(np.max(np.abs(a.bpm_y - b.bpm_y))))
+        orbits.append(b.truth.centroid_y)
+    assert tracked < 0.1 * n, tracked
+    assert worst <= 1e-9, worst
+    assert np.max(np.std(orbits, axis=0)) > 1e-7  # the jitter is there: the orbit moves by more than 100 nm

@@ -260,10 +260,11 @@ def moving_pulse(tracker: Tracker, cache: ConditionCache, static: Misalignment, 
             return (bx, by, truth.transmission, truth, False), True, mis
     # tracked with the offsets of the moment (no resumed track: the offsets changed)
     mis = ground.offsets(static)
-    if beam is not None:  # its own beam: no reference for the set condition's linear pulses
-        return noise_free_pulse(tracker, cache, mis, c, kx, ky, upto_bpm, n_read, profile, True, beam)[0], True, mis
     before = cache.tracked_reach(c) if mb is not None else None
-    result, final = noise_free_pulse(tracker, cache, mis, c, kx, ky, upto_bpm, n_read, profile, True)
+    # a jittered beam is tracked at its own condition; an offset bunch of the set condition that lost
+    # nothing is remembered by noise_free_pulse widened by its offset's excursion, so it is a reference
+    # for the following linear pulses as a pulse of the set beam is (mb is None for a jittered condition)
+    result, final = noise_free_pulse(tracker, cache, mis, c, kx, ky, upto_bpm, n_read, profile, True, beam)
     if mb is not None and upto_bpm is None and cache.tracked_reach(c) is not before:  # remembered: lost nothing
         # lost nothing: a loss-free reference for the following linear pulses, its kicks as the
         # base's total kicks and its structure shift kept (valid until the next rebase)
@@ -283,15 +284,16 @@ class NoiseFreePulses:
     Static offsets: a repeat of the last pulse's result when its repeat key
     is unchanged (ConditionCache.repeat), else noise_free_pulse (kept for the
     next repeat). Moving offsets: never a repeat; moving_pulse, its linear
-    bases following the offsets as `moving_base` (MOVING_BASES) says, or,
-    for a pulse whose incoming beam is jittered, tracked at the offsets of now.
+    bases following the offsets as `moving_base` (MOVING_BASES) says.
+    An offset bunch (incoming position/angle jitter) is linear (exact) on
+    both, where the loss-free bound allows, and a tracked one that lost
+    nothing is a reference for the following linear pulses.
 
     longitudinal_jitter (jitter_model.LONGITUDINAL_JITTER_MODES): 'tracked'
     (default) tracks every pulse with population or energy jitter at its own
-    condition (and, on a moving machine, every jittered pulse); 'derivative'
+    condition (at the offsets of now on a moving machine); 'derivative'
     takes such pulses from the linear model plus jitter_model's derivative
-    terms (`jitters`: its JitterModels), and a moving machine's offset-jittered
-    pulses from the linear path (exact), where the loss-free bound allows.
+    terms (`jitters`: its JitterModels), where the loss-free bound allows.
     """
 
     def __init__(self, tracker: Tracker, cache: ConditionCache, static: Misalignment, ground=None,
@@ -322,9 +324,6 @@ class NoiseFreePulses:
         (a moving base's refresh schedule)."""
         if self.ground is not None:
             self.ground.advance_pulses(1)
-            if beam is not None and self.jitters is None:  # moving and jittered: tracked at the offsets of now
-                return noise_free_pulse(self.tracker, self.cache, self.offsets(), c, kx, ky,
-                                        upto_bpm, n_read, profile, True, beam)[0]
             return moving_pulse(self.tracker, self.cache, self.static, self.ground, c, kx, ky, upto_bpm, n_read,
                                 profile, force_tracking, pulse_index, self.moving_base, resolution, beam,
                                 self.jitters)[0]

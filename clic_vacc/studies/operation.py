@@ -81,8 +81,8 @@ class OperationTask:
     """One run. duration_s, sample_s: machine time [s]; profile: 'name[:variant]' or '' (applied
     before machine_overrides); settings: CorrectionSettings overrides of the DW set-up (the static
     correction, periodic-DW, the feedbacks); options: strategy gain/averages; bpm_resolution [m]
-    (None: the machine file's); longitudinal_jitter: 'tracked' (default: every jittered pulse
-    tracked, exact) or 'derivative' (jitter_model.py: cheaper only where the kicks and offsets stay
+    (None: the machine file's); longitudinal_jitter: 'tracked' (default: every pulse with
+    population or energy jitter tracked, exact) or 'derivative' (jitter_model.py: cheaper only where the kicks and offsets stay
     put; on a moving full A with the profile's vibration it refreshes every 25 pulses and is slower,
     docs/operation.md)."""
 
