@@ -287,28 +287,38 @@ def test_study_resume_keys_leave_zero_operation_parameters_out():
     assert moving["ground_motion_atl"] == 1e-18 and set(moving) - set(static) == {"ground_motion_atl"}
 
 
-def test_offset_jittered_pulses_of_a_moving_machine_are_linear_and_exact(monkeypatch):
-    """Incoming position and angle jitter (0.1 sigma) on a quiet-site moving machine: the offset
-    bunches are linear in their offset, so they come from the moving base (a tracked one that lost
-    nothing is the next pulses' loss-free reference), and every reading agrees with the same pulse
-    tracked exactly (same seeds, same noise) to 1 % of the 100 nm resolution. The structure
-    correction is refreshed every pulse here: a refresh fills the structures, which draws the
-    bridges' random numbers, so two machines that fill on different schedules see different motion
-    after the first fill and could not be compared pulse by pulse (docs/operation.md)."""
-    from clic_vacc.engine import moving_base
+def test_fast_motion_does_not_depend_on_when_the_structures_are_filled(short):
+    """The structures' bridges have their own random stream: one machine seed gives the same
+    quadrupole and BPM motion whether its structures are filled every pulse or never."""
+    lat = short.lattice
+    every, never = (GroundMotion.for_lattice(GroundMotionParams(1e-18, 1.5e-9), lat, 5) for _ in range(2))
+    for _ in range(20):
+        every.advance_pulses(1)
+        never.advance_pulses(1)
+        every.structure_offsets()
+    assert all(np.array_equal(a, b) for a, b in zip(every.fast_offsets(), never.fast_offsets()))
+    assert np.any(every.structures != 0.0) and not np.any(never.structures != 0.0)
 
-    monkeypatch.setattr(moving_base, "refresh_schedule", lambda *a, **k: (1, 10 ** 9))
+
+def test_moving_machine_pulses_stay_within_the_stated_bound_with_offset_jitter():
+    """Quiet-site ATL and incoming position and angle jitter (0.1 sigma) on the short A: every pulse
+    of the machine (its moving base on the bounded schedule, the offset bunches linear in their
+    offset, a tracked one that lost nothing the next pulses' loss-free reference) agrees with the
+    same pulse tracked exactly (same seeds, same BPM noise) within the base's stated error bound
+    (10 % of the 100 nm resolution at 5 sigma), and fewer than 10 % of the pulses are tracked."""
     cfg = load_machine_config("A", final_energy=20e9, ground_motion_atl=1e-18, incoming_jitter_position=0.1,
                               incoming_jitter_angle=0.1)
     lin = Machine(cfg, seed=1, noise_seed=3, bpm_resolution=1e-7)
     exact = Machine(cfg, seed=1, noise_seed=3, bpm_resolution=1e-7)
-    n, tracked, worst, orbits = 200, 0, 0.0, []
+    n, tracked, worst, orbits = 300, 0, 0.0, []
     for _ in range(n):
         a, b = lin.pulse(), exact.pulse(force_tracking=True)
         assert b.tracked
         tracked += a.tracked
         worst = max(worst, float(np.max(np.abs(a.bpm_x - b.bpm_x))), float(np.max(np.abs(a.bpm_y - b.bpm_y))))
         orbits.append(b.truth.centroid_y)
+    bound = lin.conditions._entry(lin.condition).moving.error_bound
+    assert 0.0 < bound <= 0.1e-7
     assert tracked < 0.1 * n, tracked
-    assert worst <= 1e-9, worst
+    assert worst <= bound, (worst, bound)
     assert np.max(np.std(orbits, axis=0)) > 1e-7  # the jitter is there: the orbit moves by more than 100 nm

@@ -25,7 +25,11 @@ increment at a structure between two of them is a Brownian bridge in s
 (variance A tau (s - a)(b - s)/(b - a) around the linear interpolation),
 beyond the last one a free Brownian continuation. So the joint law of all
 offsets at the times they are read is the ATL law; only the random numbers
-differ from advancing every structure every pulse.
+differ from advancing every structure every pulse. The bridges draw from
+their own random stream, so the quadrupoles' and BPMs' motion is the same
+whenever and however often the structures are filled: two runs of one
+machine seed see the same fast motion pulse by pulse (the structures differ
+between them only by the bridges' own draws if they fill at other times).
 
 Optionally a fast vibration: an uncorrelated, non-cumulative Gaussian offset
 of every quadrupole, drawn anew at every `advance` (white pulse-to-pulse
@@ -92,6 +96,10 @@ class GroundMotion:
         self.params = params
         self.seed = int(seed)
         self._rng = np.random.default_rng(np.random.SeedSequence([self.seed, 0x6A7D]))
+        # the structures' bridges draw from their own stream: how often a consumer fills the
+        # structures (a model's refresh schedule, a tracked pulse) must not change the motion of
+        # the quadrupoles and BPMs, so every strategy of a machine sees the same fast motion
+        self._bridge_rng = np.random.default_rng(np.random.SeedSequence([self.seed, 0xB41D]))
         self.quad_s = np.asarray(quad_s, dtype=float)
         self.struct_s = np.asarray(struct_s, dtype=float)
         self.bpm_s = np.asarray(bpm_s, dtype=float)
@@ -178,7 +186,7 @@ class GroundMotion:
             merged, order = self._merged, self._merged_order
             for p in range(2):
                 wm = np.empty(merged.size)
-                wm[order] = _brownian_along(merged[order], a * tau, self._rng)
+                wm[order] = _brownian_along(merged[order], a * tau, self._bridge_rng)
                 wf, ws = wm[:nf], wm[nf:]
                 wa = np.where(left >= 0, wf[np.maximum(left, 0)], 0.0)
                 wb = np.where(inner, wf[np.minimum(right, nf - 1)], 0.0)
@@ -212,7 +220,7 @@ class GroundMotion:
         return {"seed": self.seed, "time": self.time, "struct_time": self._struct_time,
                 "params": {"atl_coefficient": self.params.atl_coefficient,
                            "vibration_rms": self.params.vibration_rms},
-                "rng": self._rng.bit_generator.state,
+                "rng": self._rng.bit_generator.state, "bridge_rng": self._bridge_rng.bit_generator.state,
                 "fast": self.fast.tolist(), "fast_at_fill": self._fast_at_fill.tolist(),
                 "structures": self.structures.tolist(), "vibration": self._vibration.tolist()}
 
@@ -228,6 +236,10 @@ class GroundMotion:
             setattr(gm, attr, arr)
         gm.time, gm._struct_time = float(state["time"]), float(state["struct_time"])
         gm._rng.bit_generator.state = state["rng"]
+        if "bridge_rng" not in state:
+            raise ValueError("ground motion state: no 'bridge_rng' (saved before the structures had their own "
+                             "random stream); it cannot be continued bit for bit")
+        gm._bridge_rng.bit_generator.state = state["bridge_rng"]
         return gm
 
     def save(self, path: str) -> None:
