@@ -95,6 +95,12 @@ NODE_PARAMS: dict[str, tuple[Any, str, tuple | None]] = {
     "feedback_every": (10, "feedback: a test pulse every this many pulses", (2, 1000000)),
     "feedback_averages": (2, "feedback: pattern cycles averaged per window step", (1, 100000)),
     "feedback_gain": (0.3, "feedback: fraction of each window's solution applied", (0.001, 1.0)),
+    "feedback_line_every": (0, "feedback: 0, or pulses per step of a whole-line orbit feedback beside the window "
+                            "steps, toward the golden orbit (the nominal readings averaged at start); each window "
+                            "step moves the golden orbit over its correctors' span only (DW-golden)", (0, 1000000)),
+    "feedback_line_gain": (0.5, "feedback: gain of the whole-line orbit feedback", (0.001, 1.0)),
+    "feedback_golden_pulses": (100, "feedback: nominal pulses averaged at start for the golden orbit (with "
+                               "feedback_line_every)", (1, 100000)),
 }
 MODES = ("procedure", "feedback")
 
@@ -408,11 +414,19 @@ class DwCorrector:
                           f"{s.pulses} pulse(s) per reading")
                 if self.opts.get("mode") == "feedback":
                     from clic_vacc.correction.feedback import FeedbackSettings, run_feedback
+                    line = dict(line_every=None)
+                    if self.opts["feedback_line_every"] > 0:  # the golden orbit: the orbit found at start
+                        g = self.iface.acquire(self.opts["feedback_golden_pulses"])
+                        line = dict(line_every=self.opts["feedback_line_every"],
+                                    line_gain=self.opts["feedback_line_gain"], golden=(g.x, g.y))
+                        self.info(f"feedback: whole-line orbit feedback every {line['line_every']} pulses, gain "
+                                  f"{line['line_gain']}, toward the orbit of {g.n_pulses} pulses at start")
                     fb = FeedbackSettings(every=self.opts["feedback_every"], averages=self.opts["feedback_averages"],
-                                          gain=self.opts["feedback_gain"], responses_from=s.response)
+                                          gain=self.opts["feedback_gain"], responses_from=s.response, **line)
                     self.info(f"feedback: a test pulse every {fb.every} pulses, gain {fb.gain}, until stopped")
                     result = run_feedback(self.iface, s, fb, stop=stop.is_set, progress=self.on_feedback_step)
-                    summary.update(mode="feedback", beam=self.iface.beam_account(), steps=len(result.steps))
+                    summary.update(mode="feedback", beam=self.iface.beam_account(), steps=len(result.steps),
+                                   line_steps=result.line_steps)
                 else:
                     result = run_correction(self.iface, s, progress=self.on_progress, stop=stop.is_set)
             except ForeignChange as exc:
@@ -444,6 +458,7 @@ class DwCorrector:
             if summary["mode"] == "feedback":  # a feedback ends by a stop, which raises out of run_feedback
                 summary.setdefault("beam", self.iface.beam_account())
                 summary.setdefault("steps", len(self.windows))
+                summary.setdefault("line_steps", self.windows[-1].get("line_steps", 0) if self.windows else 0)
             self.info(f"{status}: {self._counts()}")
         windows = getattr(result, "windows", self.windows) if result is not None else self.windows
         summary.update(windows=windows, n_windows=len({w["window"] for w in windows}))

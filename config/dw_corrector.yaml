@@ -44,6 +44,9 @@
     feedback_every: 10              # feedback: a test pulse every this many pulses
     feedback_averages: 2            # feedback: pattern cycles averaged per window step
     feedback_gain: 0.3              # feedback: fraction of each window's solution applied
+    feedback_line_every: 0          # feedback: 0, or pulses per whole-line golden-orbit step beside the window steps
+    feedback_line_gain: 0.5         # feedback: gain of the whole-line orbit feedback
+    feedback_golden_pulses: 100     # feedback: nominal pulses averaged at start for the golden orbit
 # Example schedule (seed, machines B and C: DW in the first half, MW from
 # about 1500 m, the trajectory term stressed near the end):
 #   schedule: "[{until_s: 1500.0, method: DW}, {until_s: 2800.0, method: MW}, {until_s: .inf, method: MW, weight_abs: 10.0}]"

@@ -47,7 +47,10 @@ def moving_short_machine(directory: Path) -> Path:
     return path
 
 
-def test_feedback_over_ros(tmp_path):
+@pytest.mark.parametrize("line_every", [0, 10], ids=["window-steps", "with-line-feedback"])
+def test_feedback_over_ros(tmp_path, line_every):
+    """The feedback over ROS on the drifting short A from the uncorrected machine; with_line_feedback:
+    the whole-line golden-orbit feedback beside it (DW-golden), its steps counted in the summary."""
     machine = moving_short_machine(tmp_path)
     params = dict(machine=str(machine), seed=1, rate_hz=0.0, latency_pulses=1)
     with running_machine(tmp_path, params, TOPICS, name="feedback_listener", keep=400000,
@@ -56,7 +59,8 @@ def test_feedback_over_ros(tmp_path):
         first = lis.wait_for(lambda: lis.latest(cv.TOPIC_TRUTH_EMITTANCE), 60, "truth")
         e_start = cv.from_float_array(first.data)[2]
         cmd = node_command("dw_corrector", dict(mode="feedback", feedback_every=10, feedback_averages=2,
-                                                feedback_gain=0.5, timeout_s=20.0, linger_s=2.0),
+                                                feedback_gain=0.5, feedback_line_every=line_every, timeout_s=20.0,
+                                                linger_s=2.0),
                            allow_module_fallback=False)
         dw = start_process(cmd, run["env"], run["tmp"], "dw_corrector.log")
         try:
@@ -74,6 +78,11 @@ def test_feedback_over_ros(tmp_path):
         assert summary.get("test_pattern") == "off", summary
         # the summary's beam account and step count, also after the stop that ends every feedback
         assert summary["steps"] >= STEPS and summary["beam"]["test_fraction"] == pytest.approx(0.1, abs=0.02), summary
+        if line_every:  # a line step every 10 pulses, a window step every 40 (2 cycles of 2 test beams at 1/10)
+            assert summary["line_steps"] >= 3 * summary["steps"], summary
+            assert "whole-line orbit feedback every 10 pulses" in log
+        else:
+            assert summary["line_steps"] == 0, summary
         progress = [json.loads(m.data) for m in lis.snapshot(cv.TOPIC_PROGRESS)]
         beam = progress[-1]["beam"]
         assert beam["test_fraction"] == pytest.approx(0.1, abs=0.02), beam
