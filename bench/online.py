@@ -6,22 +6,28 @@ population and energy jitter, BPM gain errors and offset drift, corrector
 calibration and gradient errors; `--site noisy` for the noisy site;
 `--ground-only` for the ground motion alone, as this bench ran before the
 errors existed) and the interleaved DW feedback (a test pulse every `--every`
-pulses, N/10 at p0 +- delta; responses measured once at start-up, inside
-machine time). Pulses with population or energy jitter are tracked one by one
+pulses, N/10 at p0 +- delta, gain `--gain`; responses measured once at start-up,
+inside machine time) beside the whole-line golden-orbit feedback (`--line-every`
+pulses a step, 0: the window steps alone; its golden orbit is 100 nominal
+pulses at start), as the strategy DW-golden:k runs it.
+`--no-longitudinal-jitter` sets the population and energy jitter to 0 (the
+reduced operation study of docs/operation.md: then no pulse needs tracking).
+Pulses with population or energy jitter are tracked one by one
 (`--longitudinal-jitter tracked`, default: exact) or taken from the derivative
 model (`derivative`, engine/jitter_model.py; its error on full A is measured
 by bench/jitter_model.py).
 
 The start is the machine DW-corrected by the procedure on its static twin (the
 same machine, seed and static errors, ground motion, vibration and BPM drift
-off, as the operation study's static phase; reported, not timed). Prints the start-up (model builds, structure responses, response
-measurement) and the pulse loop separately, the machine time run, the test
+off, as the operation study's static phase; reported, not timed). Prints the
+start-up (model builds, structure responses, response measurement) and the pulse loop separately, the machine time run, the test
 fraction and the truth emittance at the start and at the end; the last line is
 `online_hour_s: X`, the wall time of one hour of machine time (180,000 pulses):
 measured when `--seconds 3600`, else extrapolated from the loop's rate (said so
 on the line before).
-Usage: python bench/online.py [--machine A] [--final-energy eV] [--seconds 3600] [--every 10]
-                              [--site noisy] [--ground-only] [--longitudinal-jitter tracked|derivative]
+Usage: python bench/online.py [--machine A] [--final-energy eV] [--seconds 3600] [--every 10] [--gain 0.1]
+                              [--line-every 10] [--site noisy] [--ground-only] [--no-longitudinal-jitter]
+                              [--longitudinal-jitter tracked|derivative]
 """
 from __future__ import annotations
 
@@ -50,6 +56,9 @@ def main() -> None:
     ap.add_argument("--final-energy", type=float, default=None, help="cut the linac at this energy [eV]")
     ap.add_argument("--seconds", type=float, default=3600.0, help="machine time to run [s]")
     ap.add_argument("--every", type=int, default=10)
+    ap.add_argument("--gain", type=float, default=0.1, help="the DW window steps' gain (DW-golden's in the study)")
+    ap.add_argument("--line-every", type=int, default=10, help="pulses per whole-line orbit step (0: none)")
+    ap.add_argument("--no-longitudinal-jitter", action="store_true", help="population and energy jitter 0")
     ap.add_argument("--site", default=None, help="profile variant (noisy)")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--ground-only", action="store_true", help="ground motion and vibration only, no other error")
@@ -58,6 +67,8 @@ def main() -> None:
     prof = load_profile("operational", args.site)
     if args.ground_only:
         prof = {k: v for k, v in prof.items() if k in GROUND}
+    if args.no_longitudinal_jitter:
+        prof = dict(prof, bunch_population_jitter=0.0, energy_jitter=0.0)
     over = dict(prof, **({} if args.final_energy is None else {"final_energy": args.final_energy}))
     s = CorrectionSettings(method="DW")
     # the start: the machine DW-corrected as a dedicated procedure on the static machine (not timed)
@@ -83,7 +94,13 @@ def main() -> None:
         if "loop" not in marks:
             marks["loop"] = (time.perf_counter(), iface.pulses_used())
 
-    res = run_feedback(iface, s, FeedbackSettings(every=args.every, averages=2, gain=0.5, max_pulses=n),
+    line = {}
+    if args.line_every > 0:  # the golden orbit: the corrected machine's orbit at start (inside machine time)
+        g = iface.acquire(100)
+        line = dict(line_every=args.line_every, line_gain=0.5, golden=(g.x, g.y))
+    print(f"DW feedback: every {args.every}, gain {args.gain}, 2 averages; line feedback: "
+          f"{'every %d pulses, gain 0.5' % args.line_every if line else 'none'}")
+    res = run_feedback(iface, s, FeedbackSettings(every=args.every, averages=2, gain=args.gain, max_pulses=n, **line),
                        progress=progress)
     t_end = time.perf_counter()
     e_end = m.pulse().truth.emittance_y
@@ -92,7 +109,7 @@ def main() -> None:
     loop_s = t_end - t_loop0
     print(f"start-up (builds, structure responses, {res.response_pulses} response pulses): {t_loop0 - t0:.1f} s")
     print(f"feedback loop: {loop_pulses} pulses in {loop_s:.1f} s = {1e3 * loop_s / max(loop_pulses, 1):.3f} ms per pulse; "
-          f"{len(res.steps)} window steps")
+          f"{len(res.steps)} window steps, {res.line_steps} line steps")
     print(f"machine time {m.time:.1f} s; beam {res.beam}")
     print(f"gamma eps_y (truth, one pulse each): start {e_start:.4e} m, end {e_end:.4e} m")
     if m.noise_free.jitters is not None:

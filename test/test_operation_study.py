@@ -146,7 +146,7 @@ def test_dw_golden_closes_its_window_step_downstream():
         iface = InProcessMachine(_short_machine())
         resp = _model_responses(iface)
         g = iface.acquire(100)
-        strategy = Strategy.parse(name, averages=20)
+        strategy = Strategy.parse(name, averages=20, gain=0.5)  # the same step in both
         span = 10 * 2 * 20  # pulses until the first window step
         run = run_strategy(iface, strategy, span + (300 if name == "DW-golden:10" else 0), responses=resp,
                            golden=(g.x, g.y))
@@ -251,3 +251,13 @@ def test_dask_workers_share_the_static_phase(tmp_path):
     n = len(_lines(os.path.join(out, "results.jsonl")))
     run_operation_study(tasks, out, workers=1, progress_bar=False)
     assert len(_lines(os.path.join(out, "results.jsonl"))) == n == 2
+
+
+def test_cli_default_strategies_are_the_study_defaults():
+    from clic_vacc.cli import build_parser
+    from clic_vacc.studies.operation import DEFAULT_STRATEGIES
+
+    args = build_parser().parse_args(["operation"])
+    assert tuple(args.strategies.split(",")) == DEFAULT_STRATEGIES
+    assert Strategy.parse("DW-golden:10").gain == 0.1 and Strategy.parse("DW-feedback:10").gain == 0.5
+    assert Strategy.parse("DW-golden:10", gain=0.3).gain == 0.3

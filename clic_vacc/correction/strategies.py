@@ -29,8 +29,8 @@ reads their names):
   one window per step, so on full A (76 windows) a window is corrected once
   in 76 s, slower than the quiet site's ground motion spoils the machine
   (about 10 s, docs/operation.md); this one corrects the whole line 5 times a second.
-* ``DW-golden:k``: the interleaved DW feedback at 1/k beside the golden-line
-  feedback (its N = 10, gain 0.5). Each DW window step moves the golden orbit
+* ``DW-golden:k``: the interleaved DW feedback at 1/k (window-step gain 0.1 by
+  default) beside the golden-line feedback (its N = 10, gain 0.5). Each DW window step moves the golden orbit
   by the step's predicted change at the BPMs of its correctors' span only, so
   the line feedback closes the step downstream of the window. Without that a
   window step's kick change runs as an oscillation along the whole rest of the
@@ -73,6 +73,9 @@ ORBIT = ("one-to-one", "golden-orbit")  # the windowed orbit feedbacks (nominal 
 LINE_PULSES = 10  # pulses per step of the whole-line golden-orbit feedback (0.2 s at 50 Hz)
 LINE_GAIN = 0.5  # its gain beside DW (golden-line: the strategy's gain), the orbit feedbacks' gain
 PATTERNED = ("DW-feedback", "DW-golden", "DFS-online")  # a test pulse every k
+# DW-golden's window-step gain: at 0.5 its first steps took the static full A from 5.8e-8 to 2.2e-7 within
+# 10 s, at 0.1 they did not (one machine, docs/operation.md, "Why the DW feedback degraded full A")
+DW_GOLDEN_GAIN = 0.1
 CHUNK = 500  # nominal pulses per acquisition between corrections (memory only)
 # the name of each kind's parameter (error messages)
 _PARAM = {"one-to-one": "pulses", "golden-orbit": "pulses", "golden-line": "pulses", "periodic-DW": "period_s",
@@ -85,8 +88,8 @@ class StrategyError(ValueError):
 
 @dataclass(frozen=True)
 class Strategy:
-    """One strategy: kind (KINDS) and its parameter; gain [1] and averages (pattern
-    cycles per step) of the feedbacks.
+    """One strategy: kind (KINDS) and its parameter; gain [1] (default 0.5; DW-golden's window
+    steps 0.1, its line feedback always 0.5) and averages (pattern cycles per step) of the feedbacks.
 
     every: a test pulse every `every` pulses (DW-feedback, DFS-online; >= 2);
     period_s: machine time between the starts of two procedures [s] (periodic-DW; > 0);
@@ -96,10 +99,12 @@ class Strategy:
     every: int | None = None
     period_s: float | None = None
     pulses: int | None = None
-    gain: float = 0.5
+    gain: float | None = None  # None: DW_GOLDEN_GAIN for DW-golden, else 0.5
     averages: int = 2
 
     def __post_init__(self):
+        if self.gain is None:  # frozen: set once, here
+            object.__setattr__(self, "gain", DW_GOLDEN_GAIN if self.kind == "DW-golden" else 0.5)
         if self.kind not in KINDS:
             raise StrategyError(f"unknown strategy {self.kind!r}; known: {', '.join(KINDS)} "
                                 "(periodic-DW:T [s], DW-feedback:k, DW-golden:k, DFS-online:k, one-to-one[:N], golden-orbit[:N], "
@@ -295,6 +300,6 @@ def run_strategy(iface: MachineInterface, strategy: Strategy, duration_pulses: i
     return run
 
 
-__all__ = ["CHUNK", "DFS_ONLINE_DELTA", "KINDS", "LINE_GAIN", "LINE_PULSES", "ONE_TO_ONE_PULSES", "ORBIT",
+__all__ = ["CHUNK", "DFS_ONLINE_DELTA", "DW_GOLDEN_GAIN", "KINDS", "LINE_GAIN", "LINE_PULSES", "ONE_TO_ONE_PULSES", "ORBIT",
            "PATTERNED", "Strategy", "StrategyError", "StrategyRun",
            "run_strategy"]

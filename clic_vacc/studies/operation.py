@@ -71,8 +71,10 @@ from .study import _ends_with_newline, _execute, _hash, _latest_by, is_failed, l
 # the time-dependent parameters the static twin sets to zero
 MOVING_PARAMETERS = ("ground_motion_atl", "quadrupole_vibration_rms", "bpm_offset_drift")
 GOLDEN_PULSES = 100  # nominal pulses averaged for the golden orbit (the BPM noise / 10)
-DEFAULT_STRATEGIES = ("none", "one-to-one", "golden-orbit", "periodic-DW:600", "DW-feedback:10", "DW-feedback:50",
-                      "DW-feedback:200", "DW-feedback:1000", "DFS-online:10")
+# the DW feedback beside the whole-line orbit feedback (DW-golden) at the four fractions; the
+# window-step DW feedback alone (DW-feedback:k) degrades full A (docs/operation.md) and stays a named choice
+DEFAULT_STRATEGIES = ("none", "one-to-one", "golden-orbit", "golden-line", "periodic-DW:600", "DW-golden:10",
+                      "DW-golden:50", "DW-golden:200", "DW-golden:1000", "DFS-online:10")
 SAMPLE_FIELDS = ("t_s", "eps_mean", "eps_last", "eps_set", "orbit_rms_y", "delivered", "tests", "lost")
 
 
