@@ -64,6 +64,14 @@ def test_overrides_are_validated_too():
         cfg.replace(bunch_length=-1.0)
 
 
+def test_a_linac_too_long_to_build_is_refused_before_memory_is_taken():
+    """final_energy 1e99 eV would need about 3e91 structures: a clear error, not an exhausted memory."""
+    from clic_vacc.engine.lattice import build_lattice
+
+    with pytest.raises(ConfigError, match="final_energy: .* accelerating structures"):
+        build_lattice(load_machine_config("A", final_energy=1e99))
+
+
 def test_unknown_machine_name():
     with pytest.raises(ConfigError, match="Z"):
         load_machine_config("Z")

@@ -31,7 +31,7 @@ from scipy.optimize import least_squares
 
 from . import transport as tr
 from .beam import SlicedBunch, make_bunch
-from .config import MachineConfig
+from .config import ConfigError, MachineConfig
 from .constants import BPM, C_LIGHT, D_CHAIN, DRIFT, ELEMENT_NAMES, F_CHAIN, QUADRUPOLE, STRUCTURE  # noqa: F401
 from .kernels import LatticeArrays
 from .wakes import longitudinal_loss
@@ -240,6 +240,9 @@ def _match_transition(segs: list[np.ndarray], strengths0: np.ndarray, start: lis
     return ks if ok and np.max(np.abs(twiss_residual(ks))) < 1e-9 else None
 
 
+MAX_STRUCTURES = 100_000  # a lattice beyond this would not fit in memory with its models (full A: 6850)
+
+
 def build_lattice(cfg: MachineConfig, bunch: SlicedBunch | None = None) -> Lattice:
     """Build the linac for `cfg`: add half-cells until the design energy reaches final_energy."""
     if bunch is None:
@@ -249,6 +252,11 @@ def build_lattice(cfg: MachineConfig, bunch: SlicedBunch | None = None) -> Latti
     design_gain = float(np.dot(gain, bunch.slice_weight))
     if design_gain <= 0.0:
         raise ValueError("beam loading exceeds the RF gain: no acceleration")
+    n_needed = (cfg.final_energy - cfg.injection_energy) / design_gain
+    if n_needed > MAX_STRUCTURES:  # refused before memory is taken, not by running out of it
+        raise ConfigError(f"final_energy: {cfg.final_energy:.3g} eV needs about {n_needed:.3g} accelerating "
+                          f"structures at {design_gain:.3g} eV each, more than {MAX_STRUCTURES} (about 15 times "
+                          f"machine A's 6850); not a linac this simulator builds")
 
     n_sg = cfg.structures_per_girder
     spacer = (cfg.girder_length - n_sg * cfg.structure_length) / n_sg  # drift around each structure
