@@ -262,8 +262,25 @@ def _window_step(settings, lay, resp, terms, window, nominal, diffs, kicks, gain
 
 def line_inverse(response: np.ndarray, svd_cut: float) -> np.ndarray:
     """Pseudo-inverse (n_correctors, n_bpms) of a full-line response [rad/m], singular values
-    below svd_cut * s_max dropped (the procedure's cut: the weak modes are mostly noise)."""
-    u, s, vt = np.linalg.svd(np.asarray(response, dtype=float), full_matrices=False)
+    below svd_cut * s_max dropped (the procedure's cut: the weak modes are mostly noise).
+    Entries that are not finite (a measured response where the beam was lost at a BPM, or a
+    corrector at its limit) are left out, as the window solver leaves such rows out: a corrector
+    with no finite entry is not moved by the line solve, a BPM with a non-finite entry for
+    any other corrector is not read (their rows and columns of the inverse are zero)."""
+    r = np.asarray(response, dtype=float)
+    finite = np.isfinite(r)
+    if finite.all():
+        return _pinv_cut(r, svd_cut)
+    out = np.zeros((r.shape[1], r.shape[0]))
+    cols = np.flatnonzero(finite.any(axis=0))
+    rows = np.flatnonzero(finite[:, cols].all(axis=1))
+    if rows.size and cols.size:
+        out[np.ix_(cols, rows)] = _pinv_cut(r[np.ix_(rows, cols)], svd_cut)
+    return out
+
+
+def _pinv_cut(r: np.ndarray, svd_cut: float) -> np.ndarray:
+    u, s, vt = np.linalg.svd(r, full_matrices=False)
     keep = s > svd_cut * s[0] if s.size and s[0] > 0 else np.zeros(s.size, bool)
     inv = np.zeros_like(s)
     inv[keep] = 1.0 / s[keep]
