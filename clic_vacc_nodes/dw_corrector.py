@@ -222,7 +222,8 @@ class DwCorrector:
         self.t0 = time.monotonic()
         self.windows: list[dict] = []  # from the progress events (a stopped run has no result)
         self.n_windows = 0
-        self.last_kicks = None  # kicks after the last completed window iteration
+        self.last_kicks = None  # kicks after the last completed window iteration (feedback: the last step applied)
+        self.line_steps = 0  # the feedback's whole-line steps applied so far (feedback_line_every)
         self._last_log = time.monotonic()
 
     def info(self, line: str) -> None:
@@ -278,6 +279,14 @@ class DwCorrector:
         if entry["step"] % 10 == 0:
             self.info(f"feedback step {entry['step']} (window {entry['window'] + 1}/{self.n_windows}): rms nominal y "
                       f"{entry['rms_nominal_y'] * 1e6:.2f} um, {entry['pulses_used']} pulses, beam {d['beam']}")
+
+    def on_feedback_kicks(self, applied: dict) -> None:
+        """Every kick change of the feedback the machine confirmed, a whole-line step as a window
+        step: after a stop or a fault these are the kicks of the last completed step."""
+        self.last_kicks = (np.array(applied["kicks_x"]), np.array(applied["kicks_y"]))
+        self.line_steps = int(applied["line_steps"])
+        if self.line_steps:
+            self._last_step = f"feedback line step {self.line_steps}, after {len(self.windows)} window step(s)"
 
     def _heartbeat(self, done: threading.Event) -> None:
         """A line at least every HEARTBEAT_S while the correction runs."""
@@ -424,7 +433,8 @@ class DwCorrector:
                     fb = FeedbackSettings(every=self.opts["feedback_every"], averages=self.opts["feedback_averages"],
                                           gain=self.opts["feedback_gain"], responses_from=s.response, **line)
                     self.info(f"feedback: a test pulse every {fb.every} pulses, gain {fb.gain}, until stopped")
-                    result = run_feedback(self.iface, s, fb, stop=stop.is_set, progress=self.on_feedback_step)
+                    result = run_feedback(self.iface, s, fb, stop=stop.is_set, progress=self.on_feedback_step,
+                                          applied=self.on_feedback_kicks)
                     summary.update(mode="feedback", beam=self.iface.beam_account(), steps=len(result.steps),
                                    line_steps=result.line_steps)
                 else:
@@ -458,7 +468,7 @@ class DwCorrector:
             if summary["mode"] == "feedback":  # a feedback ends by a stop, which raises out of run_feedback
                 summary.setdefault("beam", self.iface.beam_account())
                 summary.setdefault("steps", len(self.windows))
-                summary.setdefault("line_steps", self.windows[-1].get("line_steps", 0) if self.windows else 0)
+                summary.setdefault("line_steps", self.line_steps)
             self.info(f"{status}: {self._counts()}")
         windows = getattr(result, "windows", self.windows) if result is not None else self.windows
         summary.update(windows=windows, n_windows=len({w["window"] for w in windows}))

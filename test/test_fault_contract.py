@@ -646,3 +646,33 @@ def test_a_timeout_puts_back_only_what_nobody_else_changed():
     assert {e["setting"] for e in summary["restored"]} == {"kicks_y", "bunch_population", "energy_offset",
                                                            "energy_offset_mode"}
     assert {e["setting"] for e in summary["unchanged"]} == {"quad_scaling"}
+
+
+def test_a_stopped_feedback_keeps_the_kicks_of_its_last_line_step():
+    """The feedback with the whole-line orbit feedback (feedback_line_every): a stop comes after
+    line steps that followed the last window step. The clean-up keeps the kicks of the last line
+    step the machine confirmed (reported through run_feedback's `applied`), not those of the last
+    window step, which would undo the line feedback's steps since."""
+    from clic_vacc.engine.test_pattern import TestPattern
+    from clic_vacc_nodes.ros_machine import StopRequested
+
+    class _PatternMachine(_FakeMachine):
+        def set_test_pattern(self, pattern):
+            self.requests.append(("pattern", pattern))
+
+    z = np.zeros(3)
+    iface = _PatternMachine((6e9, 0.0, 1.0, 1.0, 0), (z, z))
+    dw = _corrector_with(iface, (z + 1e-6, z + 1e-6))  # the last window step's kicks
+    dw.opts, dw.windows = {"mode": "feedback"}, [{"step": 0}]
+    for n in (5, 6, 7):  # three line steps after it, each confirmed by the machine
+        dw.on_feedback_kicks(dict(kicks_x=z + n * 1e-7, kicks_y=z - n * 1e-7, line_steps=n))
+    iface._kicks = (z + 9e-7, z - 9e-7)  # the request the stop interrupted, applied by finish_pending
+    summary = {}
+    dw._restore(StopRequested("stop"), summary)
+    assert dw.line_steps == 7
+    assert iface.requests[0] == ("pattern", TestPattern())
+    kicks = [r for r in iface.requests if r[0] == "kicks"]
+    assert len(kicks) == 1
+    np.testing.assert_array_equal(kicks[0][1], z + 7e-7)
+    np.testing.assert_array_equal(kicks[0][2], z - 7e-7)
+    assert all("line step 7" in e["source"] for e in summary["restored"] if e["setting"].startswith("kicks"))

@@ -1,11 +1,21 @@
 """The whole-line golden-orbit feedback (correction/feedback.py, FeedbackSettings.line_every).
 
-The full-line inverse leaves out the entries a measured response could not give (beam lost at a
-BPM, a corrector at its limit) instead of failing.
+The short A (cut at 20 GeV: 32 correctors, 78 BPMs), static, the wake-free model's responses:
+the full-line inverse leaves out the entries a measured response could not give (beam lost at a
+BPM, a corrector at its limit) instead of failing, every kick change of the feedback (line steps
+included) is reported to the caller that must know the kicks after a stop.
 """
 import numpy as np
 
-from clic_vacc.correction.feedback import line_inverse
+from clic_vacc.control.in_process import InProcessMachine
+from clic_vacc.correction.feedback import FeedbackSettings, line_inverse, run_feedback
+from clic_vacc.correction.settings import CorrectionSettings
+from clic_vacc.engine.config import load_machine_config
+from clic_vacc.engine.machine import Machine
+
+
+def _short():
+    return InProcessMachine(Machine(load_machine_config("A", final_energy=20e9), seed=1, noise_seed=7))
 
 
 def test_line_inverse_leaves_out_what_a_measured_response_could_not_give():
@@ -25,3 +35,38 @@ def test_line_inverse_leaves_out_what_a_measured_response_could_not_give():
     np.testing.assert_allclose(inv[np.ix_(cols, rows)], np.linalg.pinv(r[np.ix_(rows, cols)]), rtol=1e-10, atol=1e-12)
     assert not np.any(inv[:, [4, 9]]) and not np.any(inv[3])
     assert not np.any(line_inverse(np.full((4, 3), np.nan), 1e-3))
+
+
+def test_every_kick_change_of_the_line_feedback_is_reported():
+    """DW beside the line feedback, 220 pulses: a line step every 10 pulses, a window step every
+    40 (2 cycles of the 2 test beams at 1/10). Each confirmed kick change reaches `applied`, line
+    steps included, with the kicks the machine then has: the caller of a stopped feedback knows
+    the kicks of the last step, not only those of the last window step."""
+    iface = _short()
+    s = CorrectionSettings(method="DW", response="model")
+    g = iface.acquire(20)
+    seen, windows = [], []
+
+    def applied(entry):
+        kx, ky = iface.correctors()
+        assert np.array_equal(entry["kicks_x"], kx) and np.array_equal(entry["kicks_y"], ky)
+        seen.append(entry)
+
+    fb = FeedbackSettings(every=10, averages=2, gain=0.3, responses_from="model", max_pulses=220, line_every=10,
+                          golden=(g.x, g.y))
+    res = run_feedback(iface, s, fb, progress=windows.append, applied=applied)
+    assert res.line_steps == len(seen) == 22 and len(windows) == len(res.steps) == 5
+    assert [e["line_steps"] for e in seen] == list(range(1, 23))
+    assert np.array_equal(seen[-1]["kicks_y"], res.kicks_y) and np.array_equal(seen[-1]["kicks_x"], res.kicks_x)
+    # the last line steps came after the last window step: its kicks are not the last ones applied
+    assert windows[-1]["line_steps"] < res.line_steps
+    assert not np.array_equal(windows[-1]["kicks_y"], res.kicks_y)
+
+
+def test_the_window_feedback_reports_its_kicks_too():
+    iface = _short()
+    seen = []
+    res = run_feedback(iface, CorrectionSettings(method="DW", response="model"),
+                       FeedbackSettings(every=10, averages=2, responses_from="model", max_pulses=80), applied=seen.append)
+    assert len(seen) == len(res.steps) == 2 and all(e["line_steps"] == 0 for e in seen)
+    assert np.array_equal(seen[-1]["kicks_y"], res.kicks_y)

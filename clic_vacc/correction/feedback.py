@@ -137,15 +137,19 @@ def measure_responses(iface: MachineInterface, settings: CorrectionSettings,
 
 def run_feedback(iface: MachineInterface, settings: CorrectionSettings, fb: FeedbackSettings,
                  stop: Callable[[], bool] | None = None,
-                 progress: Callable[[dict], None] | None = None) -> FeedbackResult:
-    """Run the interleaved feedback until stop() (polled between steps) or fb.max_pulses."""
+                 progress: Callable[[dict], None] | None = None,
+                 applied: Callable[[dict], None] | None = None) -> FeedbackResult:
+    """Run the interleaved feedback until stop() (polled between steps) or fb.max_pulses.
+    progress: called after each window step; applied: after every kick change the machine
+    confirmed (window steps and whole-line steps alike), with kicks_x, kicks_y [rad] and
+    line_steps, so a caller stopped by a fault knows the kicks of the last step."""
     from threadpoolctl import threadpool_limits
 
     with threadpool_limits(limits=1, user_api="blas"):
-        return _run(iface, settings, fb, stop, progress)
+        return _run(iface, settings, fb, stop, progress, applied)
 
 
-def _run(iface, settings, fb, stop, progress) -> FeedbackResult:
+def _run(iface, settings, fb, stop, progress, applied=None) -> FeedbackResult:
     lay = iface.layout
     terms = test_beams(settings, lay.bpm_resolution)
     if not terms and settings.method != "one-to-one":
@@ -170,8 +174,13 @@ def _run(iface, settings, fb, stop, progress) -> FeedbackResult:
     loop = _line_loop if fb.line_every is not None else _window_loop
     ok = False
     try:
+        def set_kicks(kx, ky):
+            iface.set_correctors(x=kx, y=ky)
+            if applied is not None:
+                applied(dict(kicks_x=kx.copy(), kicks_y=ky.copy(), line_steps=result.line_steps))
+
         result.stopped = loop(iface, settings, fb, terms, resp, result, lambda: stop is not None and stop(), done,
-                              progress)
+                              progress, set_kicks)
         ok = True
     finally:
         try:
@@ -187,7 +196,7 @@ def _run(iface, settings, fb, stop, progress) -> FeedbackResult:
     return result
 
 
-def _window_loop(iface, settings, fb, terms, resp, result, stopped, done, progress) -> bool:
+def _window_loop(iface, settings, fb, terms, resp, result, stopped, done, progress, set_kicks) -> bool:
     """Window steps alone: each acquires one span of pulses, reads every condition under the
     current kicks and steps one window. Returns True if stopped by stop(), False at max_pulses."""
     lay = iface.layout
@@ -216,7 +225,7 @@ def _window_loop(iface, settings, fb, terms, resp, result, stopped, done, progre
         skipped = _window_step(settings, lay, resp, terms, wins[w], (u0.x, u0.y),
                                {c: (reads[c].x - u0.x, reads[c].y - u0.y) for c, _ in terms},
                                (kx, ky), fb.gain, fb.golden)
-        iface.set_correctors(x=kx, y=ky)
+        set_kicks(kx, ky)
         entry = dict(step=step, window=w, first_corrector=int(corr[0]), last_corrector=int(corr[-1]),
                      pulses_used=iface.pulses_used(), revision=rev,
                      rms_nominal_y=float(np.sqrt(np.nanmean(u0.y[bpms] ** 2))), skipped_planes=skipped)
@@ -294,7 +303,7 @@ def _classify(st: MachineState, conds: list[BeamCondition], nominal_population: 
     return None
 
 
-def _line_loop(iface, settings, fb, terms, resp, result, stopped, done, progress) -> bool:
+def _line_loop(iface, settings, fb, terms, resp, result, stopped, done, progress, set_kicks) -> bool:
     """The feedback with the whole-line orbit feedback beside it (FeedbackSettings.line_every).
 
     Every line_every pulses: the nominal pulses of the current kicks are averaged and every
@@ -373,11 +382,11 @@ def _line_loop(iface, settings, fb, terms, resp, result, stopped, done, progress
             nom_sum[1][:] = 0.0
             nom_n = 0
             step += 1
-            iface.set_correctors(x=kx, y=ky)
+            set_kicks(kx, ky)
             if progress is not None:
                 progress(dict(entry, kicks_x=kx.copy(), kicks_y=ky.copy()))
         else:
-            iface.set_correctors(x=kx, y=ky)
+            set_kicks(kx, ky)
     return True
 
 
