@@ -3,9 +3,11 @@
 The short A (cut at 20 GeV: 32 correctors, 78 BPMs), static, the wake-free model's responses:
 the full-line inverse leaves out the entries a measured response could not give (beam lost at a
 BPM, a corrector at its limit) instead of failing, every kick change of the feedback (line steps
-included) is reported to the caller that must know the kicks after a stop.
+included) is reported to the caller that must know the kicks after a stop, and a line step of
+one pulse beside test beams (which could never be paired) is refused before anything changes.
 """
 import numpy as np
+import pytest
 
 from clic_vacc.control.in_process import InProcessMachine
 from clic_vacc.correction.feedback import FeedbackSettings, line_inverse, run_feedback
@@ -70,3 +72,18 @@ def test_the_window_feedback_reports_its_kicks_too():
                        FeedbackSettings(every=10, averages=2, responses_from="model", max_pulses=80), applied=seen.append)
     assert len(seen) == len(res.steps) == 2 and all(e["line_steps"] == 0 for e in seen)
     assert np.array_equal(seen[-1]["kicks_y"], res.kicks_y)
+
+
+def test_a_one_pulse_line_step_beside_test_beams_is_refused_before_anything_changes():
+    """line_every = 1 changes the kicks every pulse, so no test pulse ever has a nominal pulse of
+    its own kicks to pair with and no window step would ever come: refused, nothing sent."""
+    iface = _short()
+    k0, p0 = iface.correctors(), iface.pulses_used()
+    with pytest.raises(ValueError, match="line_every must be >= 2"):
+        run_feedback(iface, CorrectionSettings(method="DW", response="model"),
+                     FeedbackSettings(every=10, averages=1, responses_from="model", max_pulses=50, line_every=1))
+    assert iface.pulses_used() == p0 and all(np.array_equal(a, b) for a, b in zip(iface.correctors(), k0))
+    # the line feedback alone (one-to-one: no test beam) may step every pulse
+    res = run_feedback(iface, CorrectionSettings(method="one-to-one", response="model", schedule=[]),
+                       FeedbackSettings(responses_from="model", max_pulses=5, line_every=1))
+    assert res.line_steps == 5 and res.steps == []

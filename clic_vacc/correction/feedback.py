@@ -55,7 +55,8 @@ class FeedbackSettings:
     golden: (x, y) nominal readings [m] the trajectory term steers toward (a reference
     orbit, e.g. the corrected machine's), None: toward zero, as the procedure;
     line_every: if set, a whole-line orbit feedback runs beside the window steps: every
-    `line_every` pulses it steers all nominal readings toward the golden orbit (`golden`,
+    `line_every` pulses (>= 2 beside test beams, which pair with nominal pulses of the same
+    kicks within those pulses) it steers all nominal readings toward the golden orbit (`golden`,
     or zero) with one full-line solve, gain `line_gain`; each window step of a difference
     method then moves the golden orbit by its own predicted change, only at the BPMs of
     its correctors' span, so the line feedback closes the step's orbit change downstream
@@ -154,6 +155,10 @@ def _run(iface, settings, fb, stop, progress, applied=None) -> FeedbackResult:
     terms = test_beams(settings, lay.bpm_resolution)
     if not terms and settings.method != "one-to-one":
         raise ValueError(f"feedback: method {settings.method!r} has no test beam to interleave")
+    if terms and fb.line_every is not None and int(fb.line_every) < 2:
+        # a test pulse pairs with nominal pulses of its own kicks in the same line_every pulses, and
+        # every line step changes the kicks: with 1 pulse per step no test pulse ever has a partner
+        raise ValueError(f"feedback: line_every must be >= 2 pulses beside the test beams of {settings.method!r}")
     conds = [NOMINAL] + [c for c, _ in terms]
     p0 = iface.pulses_used()
     if callable(fb.responses_from):
