@@ -285,8 +285,9 @@ class DwCorrector:
         step: after a stop or a fault these are the kicks of the last completed step."""
         self.last_kicks = (np.array(applied["kicks_x"]), np.array(applied["kicks_y"]))
         self.line_steps = int(applied["line_steps"])
-        if self.line_steps:
-            self._last_step = f"feedback line step {self.line_steps}, after {len(self.windows)} window step(s)"
+        n = self.line_steps
+        self._last_step = (f"feedback line step {n}, after {len(self.windows)} window step(s)" if n
+                           else f"feedback step {len(self.windows)}")  # the window step about to be reported
 
     def _heartbeat(self, done: threading.Event) -> None:
         """A line at least every HEARTBEAT_S while the correction runs."""
