@@ -87,3 +87,20 @@ def test_a_one_pulse_line_step_beside_test_beams_is_refused_before_anything_chan
     res = run_feedback(iface, CorrectionSettings(method="one-to-one", response="model", schedule=[]),
                        FeedbackSettings(responses_from="model", max_pulses=5, line_every=1))
     assert res.line_steps == 5 and res.steps == []
+
+
+@pytest.mark.parametrize("line_every", [None, 10], ids=["window-steps", "with-line-feedback"])
+def test_a_golden_orbit_of_the_wrong_length_is_refused_before_anything_changes(line_every):
+    """A golden orbit that is not one reading per BPM: a clear error before any pulse is spent,
+    any pattern set or any kick changed (before, a broadcasting error after the first span)."""
+    iface = _short()
+    k0, p0 = iface.correctors(), iface.pulses_used()
+    n = iface.layout.n_bpms
+    patterns = []
+    iface.set_test_pattern = patterns.append  # records any pattern the feedback would send
+    with pytest.raises(ValueError, match=f"golden must have one reading per BPM \\({n}\\), got {n - 1} and {n}"):
+        run_feedback(iface, CorrectionSettings(method="DW", response="model"),
+                     FeedbackSettings(every=10, averages=1, responses_from="model", max_pulses=50, line_every=line_every,
+                                      golden=(np.zeros(n - 1), np.zeros(n))))
+    assert iface.pulses_used() == p0 and all(np.array_equal(a, b) for a, b in zip(iface.correctors(), k0))
+    assert patterns == []

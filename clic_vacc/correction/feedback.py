@@ -155,6 +155,9 @@ def _run(iface, settings, fb, stop, progress, applied=None) -> FeedbackResult:
     terms = test_beams(settings, lay.bpm_resolution)
     if not terms and settings.method != "one-to-one":
         raise ValueError(f"feedback: method {settings.method!r} has no test beam to interleave")
+    if fb.golden is not None and any(np.size(g) != lay.n_bpms for g in fb.golden):
+        raise ValueError(f"feedback: golden must have one reading per BPM ({lay.n_bpms}), "
+                         f"got {np.size(fb.golden[0])} and {np.size(fb.golden[1])}")
     if terms and fb.line_every is not None and int(fb.line_every) < 2:
         # a test pulse pairs with nominal pulses of its own kicks in the same line_every pulses, and
         # every line step changes the kicks: with 1 pulse per step no test pulse ever has a partner
