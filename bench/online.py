@@ -100,8 +100,9 @@ def main() -> None:
         line = dict(line_every=args.line_every, line_gain=0.5, golden=(g.x, g.y))
     print(f"DW feedback: every {args.every}, gain {args.gain}, 2 averages; line feedback: "
           f"{'every %d pulses, gain 0.5' % args.line_every if line else 'none'}")
+    # the loop starts at the first kick change of the feedback (a line step, or without it a window step)
     res = run_feedback(iface, s, FeedbackSettings(every=args.every, averages=2, gain=args.gain, max_pulses=n, **line),
-                       progress=progress)
+                       progress=progress, applied=progress)
     t_end = time.perf_counter()
     e_end = m.pulse().truth.emittance_y
     t_loop0, p_loop0 = marks.get("loop", (t0, 0))
