@@ -52,7 +52,9 @@ def test_feedback_over_ros(tmp_path, line_every):
     """The feedback over ROS on the drifting short A from the uncorrected machine; with_line_feedback:
     the whole-line golden-orbit feedback beside it (DW-golden), its steps counted in the summary."""
     machine = moving_short_machine(tmp_path)
-    params = dict(machine=str(machine), seed=1, rate_hz=0.0, latency_pulses=1)
+    # a fixed pulse rate: free running (rate_hz 0), the machine time per feedback step depended on the
+    # box's load (the line feedback's many kick changes under 4 CPU-bound jobs on 2 cores: 9x down, not 10x)
+    params = dict(machine=str(machine), seed=1, rate_hz=100.0, latency_pulses=1)
     with running_machine(tmp_path, params, TOPICS, name="feedback_listener", keep=400000,
                          allow_module_fallback=False) as run:
         lis = run["listener"]
