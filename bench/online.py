@@ -45,7 +45,8 @@ from clic_vacc.engine.config import load_machine_config  # noqa: E402
 from clic_vacc.engine.ground_motion import PULSE_RATE  # noqa: E402
 from clic_vacc.engine.machine import Machine  # noqa: E402
 from clic_vacc.engine.profiles import load_profile  # noqa: E402
-from clic_vacc.studies.operation import MOVING_PARAMETERS  # noqa: E402
+from clic_vacc.correction.strategies import LINE_GAIN  # noqa: E402
+from clic_vacc.studies.operation import GOLDEN_PULSES, MOVING_PARAMETERS  # noqa: E402
 
 GROUND = ("ground_motion_atl", "quadrupole_vibration_rms")  # --ground-only
 
@@ -96,10 +97,10 @@ def main() -> None:
 
     line = {}
     if args.line_every > 0:  # the golden orbit: the corrected machine's orbit at start (inside machine time)
-        g = iface.acquire(100)
-        line = dict(line_every=args.line_every, line_gain=0.5, golden=(g.x, g.y))
+        g = iface.acquire(GOLDEN_PULSES)
+        line = dict(line_every=args.line_every, line_gain=LINE_GAIN, golden=(g.x, g.y))
     print(f"DW feedback: every {args.every}, gain {args.gain}, 2 averages; line feedback: "
-          f"{'every %d pulses, gain 0.5' % args.line_every if line else 'none'}")
+          f"{f'every {args.line_every} pulses, gain {LINE_GAIN}' if line else 'none'}")
     # the loop starts at the first kick change of the feedback (a line step, or without it a window step)
     res = run_feedback(iface, s, FeedbackSettings(every=args.every, averages=2, gain=args.gain, max_pulses=n, **line),
                        progress=progress, applied=progress)

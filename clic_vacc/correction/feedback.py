@@ -335,18 +335,21 @@ def _line_loop(iface, settings, fb, terms, resp, result, stopped, done, progress
         [np.asarray(fb.golden[p], dtype=float).copy() for p in (0, 1)]
     cs, bs = np.asarray(lay.corrector_s, dtype=float), np.asarray(lay.bpm_s, dtype=float)
     nominal_pop = lay.nominal_population
-    sums = {c: [np.zeros(n_bpm), np.zeros(n_bpm)] for c in tests}  # summed test - nominal differences
-    counts = {c: 0 for c in tests}
-    nom_sum, nom_n = [np.zeros(n_bpm), np.zeros(n_bpm)], 0
+
+    def fresh():  # the window step's sums: test - nominal differences per test beam, and the nominal readings
+        return ({c: [np.zeros(n_bpm), np.zeros(n_bpm)] for c in tests}, {c: 0 for c in tests},
+                [np.zeros(n_bpm), np.zeros(n_bpm)], 0)
+
+    sums, counts, nom_sum, nom_n = fresh()
     step = 0
     while not stopped():
         if done():
             return False
         groups = iface.acquire_by_state(int(fb.line_every))
-        nominal = {st.corrector_revision: a for st, a in groups.items()
-                   if _classify(st, conds, nominal_pop) is NOMINAL}
+        kinds = {st: _classify(st, conds, nominal_pop) for st in groups}
+        nominal = {st.corrector_revision: a for st, a in groups.items() if kinds[st] is NOMINAL}
         for st, a in groups.items():
-            c = _classify(st, conds, nominal_pop)
+            c = kinds[st]
             if c is None or c is NOMINAL or st.corrector_revision not in nominal:
                 continue  # another state, or no nominal pulse of the same kicks to pair with
             ref = nominal[st.corrector_revision]
@@ -382,13 +385,7 @@ def _line_loop(iface, settings, fb, terms, resp, result, stopped, done, progress
                          rms_nominal_y=float(np.sqrt(np.nanmean(nominal_avg[1][bpms] ** 2))),
                          skipped_planes=skipped, line_steps=result.line_steps)
             result.steps.append(entry)
-            for c in tests:
-                sums[c][0][:] = 0.0
-                sums[c][1][:] = 0.0
-                counts[c] = 0
-            nom_sum[0][:] = 0.0
-            nom_sum[1][:] = 0.0
-            nom_n = 0
+            sums, counts, nom_sum, nom_n = fresh()
             step += 1
             set_kicks(kx, ky)
             if progress is not None:

@@ -73,6 +73,8 @@ ORBIT = ("one-to-one", "golden-orbit")  # the windowed orbit feedbacks (nominal 
 LINE_PULSES = 10  # pulses per step of the whole-line golden-orbit feedback (0.2 s at 50 Hz)
 LINE_GAIN = 0.5  # its gain beside DW (golden-line: the strategy's gain), the orbit feedbacks' gain
 PATTERNED = ("DW-feedback", "DW-golden", "DFS-online")  # a test pulse every k
+DEFAULT_PULSES = {"one-to-one": ONE_TO_ONE_PULSES, "golden-orbit": ONE_TO_ONE_PULSES,
+                  "golden-line": LINE_PULSES}  # the orbit feedbacks: pulses per step, N of kind[:N]
 # DW-golden's window-step gain: at 0.5 its first steps took the static full A from 5.8e-8 to 2.2e-7 within
 # 10 s, at 0.1 they did not (one machine, docs/operation.md, "Why the DW feedback degraded full A")
 DW_GOLDEN_GAIN = 0.1
@@ -116,7 +118,7 @@ class Strategy:
         if self.kind == "periodic-DW":
             if self.period_s is None or not math.isfinite(self.period_s) or self.period_s <= 0:
                 raise StrategyError(f"periodic-DW: the period T must be > 0 s, got {self.period_s!r}")
-        if self.kind in ORBIT + ("golden-line",) and (self.pulses is None or int(self.pulses) != self.pulses or self.pulses < 2):
+        if self.kind in DEFAULT_PULSES and (self.pulses is None or int(self.pulses) != self.pulses or self.pulses < 2):
             raise StrategyError(f"{self.kind}: nominal pulses per step must be an integer >= 2, got {self.pulses!r}")
         if not (isinstance(self.gain, (int, float)) and 0.0 < self.gain <= 1.0):
             raise StrategyError(f"{self.kind}: gain must be in (0, 1], got {self.gain!r}")
@@ -137,10 +139,8 @@ class Strategy:
             if sep:
                 raise StrategyError("strategy 'none' takes no parameter")
             return cls(kind, **options)
-        if kind in ORBIT and not sep:
-            return cls(kind, pulses=ONE_TO_ONE_PULSES, **options)
-        if kind == "golden-line" and not sep:
-            return cls(kind, pulses=LINE_PULSES, **options)
+        if kind in DEFAULT_PULSES and not sep:
+            return cls(kind, pulses=DEFAULT_PULSES[kind], **options)
         if not sep or not arg:
             raise StrategyError(f"strategy {kind!r} needs its parameter: {kind}:<{_PARAM[kind]}>")
         try:
@@ -151,7 +151,7 @@ class Strategy:
             return cls(kind, period_s=value, **options)
         if not value.is_integer():
             raise StrategyError(f"strategy {kind!r}: {_PARAM[kind]} must be an integer, got {arg!r}")
-        if kind in ORBIT + ("golden-line",):
+        if kind in DEFAULT_PULSES:
             return cls(kind, pulses=int(value), **options)
         return cls(kind, every=int(value), **options)
 
@@ -160,10 +160,8 @@ class Strategy:
         """The strategy's name as `parse` reads it (one-to-one without its default N)."""
         if self.kind == "none":
             return "none"
-        if self.kind in ORBIT:
-            return self.kind if self.pulses == ONE_TO_ONE_PULSES else f"{self.kind}:{self.pulses}"
-        if self.kind == "golden-line":
-            return self.kind if self.pulses == LINE_PULSES else f"{self.kind}:{self.pulses}"
+        if self.kind in DEFAULT_PULSES:
+            return self.kind if self.pulses == DEFAULT_PULSES[self.kind] else f"{self.kind}:{self.pulses}"
         if self.kind == "periodic-DW":
             return f"periodic-DW:{self.period_s:g}"
         return f"{self.kind}:{self.every}"
@@ -179,7 +177,7 @@ class Strategy:
         dw = dw if dw is not None else CorrectionSettings(method="DW")
         if self.kind in ("periodic-DW", "DW-feedback", "DW-golden"):
             return dw
-        if self.kind in ORBIT + ("golden-line",):
+        if self.kind in DEFAULT_PULSES:
             return dataclasses.replace(dw, method="one-to-one", schedule=[])
         if self.kind == "DFS-online":
             # the procedure's weights, as every strategy (docs/operation.md, the pilot: with the weight 100
@@ -271,23 +269,16 @@ def run_strategy(iface: MachineInterface, strategy: Strategy, duration_pulses: i
             raise KeyError(f"{strategy.name}: no response given for condition(s) {missing}")
         if kind in ("golden-orbit", "golden-line", "DW-golden") and golden is None:
             raise StrategyError(f"{kind}: give the golden orbit (the corrected machine's readings)")
+        given = dict(responses_from=lambda _iface, conds: {c: responses[c] for c in conds}, max_pulses=end - p0)
         if kind in ORBIT:
             fb = FeedbackSettings(every=int(strategy.pulses), averages=1, gain=strategy.gain,
-                                  responses_from=lambda _iface, conds: {c: responses[c] for c in conds},
-                                  max_pulses=end - p0, golden=golden if kind == "golden-orbit" else None)
+                                  golden=golden if kind == "golden-orbit" else None, **given)
         elif kind == "golden-line":
-            fb = FeedbackSettings(line_every=int(strategy.pulses), line_gain=strategy.gain, golden=golden,
-                                  responses_from=lambda _iface, conds: {c: responses[c] for c in conds},
-                                  max_pulses=end - p0)
-        elif kind == "DW-golden":
+            fb = FeedbackSettings(line_every=int(strategy.pulses), line_gain=strategy.gain, golden=golden, **given)
+        else:  # the patterned feedbacks; DW-golden with the line feedback beside it
+            line = dict(line_every=LINE_PULSES, line_gain=LINE_GAIN, golden=golden) if kind == "DW-golden" else {}
             fb = FeedbackSettings(every=int(strategy.every), averages=int(strategy.averages), gain=strategy.gain,
-                                  line_every=LINE_PULSES, line_gain=LINE_GAIN, golden=golden,
-                                  responses_from=lambda _iface, conds: {c: responses[c] for c in conds},
-                                  max_pulses=end - p0)
-        else:
-            fb = FeedbackSettings(every=int(strategy.every), averages=int(strategy.averages), gain=strategy.gain,
-                                  responses_from=lambda _iface, conds: {c: responses[c] for c in conds},
-                                  max_pulses=end - p0)
+                                  **line, **given)
 
         def step(entry):
             run.steps += 1
@@ -300,6 +291,5 @@ def run_strategy(iface: MachineInterface, strategy: Strategy, duration_pulses: i
     return run
 
 
-__all__ = ["CHUNK", "DFS_ONLINE_DELTA", "DW_GOLDEN_GAIN", "KINDS", "LINE_GAIN", "LINE_PULSES", "ONE_TO_ONE_PULSES", "ORBIT",
-           "PATTERNED", "Strategy", "StrategyError", "StrategyRun",
-           "run_strategy"]
+__all__ = ["CHUNK", "DEFAULT_PULSES", "DFS_ONLINE_DELTA", "DW_GOLDEN_GAIN", "KINDS", "LINE_GAIN", "LINE_PULSES",
+           "ONE_TO_ONE_PULSES", "ORBIT", "PATTERNED", "Strategy", "StrategyError", "StrategyRun", "run_strategy"]
