@@ -57,6 +57,8 @@ def main() -> None:
 
     def pulse(**kw):
         p = inner(**kw)
+        if p.pulse_id % args.check == 0:
+            m.flush()  # this pulse's readings and truth now (a deferred block's come at its end)
         if p.pulse_id % args.check == 0 and kw.get("upto_bpm") is None and np.isfinite(p.truth.emittance_y):
             t = time.perf_counter()
             kx, ky = m.errors.applied_kicks(m._kx, m._ky)

@@ -37,14 +37,11 @@ def run(cfg_static, cfg_moving, seed: int, seconds: float, every: int | None, ki
     iface = InProcessMachine(m)
     iface.set_correctors(*kicks)
     eps = []
-    inner = m.pulse
 
-    def pulse(**kw):
-        p = inner(**kw)
+    def watch(p):  # every pulse once read (the in-process interface defers its blocks' readings)
         if is_nominal(p.condition, m.cfg.bunch_population) and np.isfinite(p.truth.emittance_y):
             eps.append(p.truth.emittance_y)
-        return p
-    m.pulse = pulse
+    m.watchers.append(watch)
     n = int(seconds * 50)
     if every is None:
         for _ in range(n):

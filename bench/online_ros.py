@@ -191,16 +191,13 @@ def in_process(args, kicks, pattern_pulse: int, noise_seed: int | None, startup_
     m = Machine(config_of(args), seed=args.seed, noise_seed=noise_seed)
     nominal_pop = m.cfg.bunch_population
     ids, nominal, eps = [], [], []
-    inner = m.pulse
 
-    def pulse(**kw):
-        p = inner(**kw)
+    def watch(p):  # every pulse once read, whoever asks for it (the in-process interface defers its blocks)
         ids.append(p.pulse_id)
         nominal.append(is_nominal(p.condition, nominal_pop))
         eps.append(float(p.truth.emittance_y))
-        return p
 
-    m.pulse = pulse  # every pulse, whoever asks for it
+    m.watchers.append(watch)
     applied = {}
 
     class Aligned(InProcessMachine):

@@ -322,3 +322,67 @@ def test_moving_machine_pulses_stay_within_the_stated_bound_with_offset_jitter()
     assert tracked < 0.1 * n, tracked
     assert worst <= bound, (worst, bound)
     assert np.max(np.std(orbits, axis=0)) > 1e-7  # the jitter is there: the orbit moves by more than 100 nm
+
+
+def _bridge_fill_reference(gm, tau, z_pair):
+    """The structure fill as numpy expressions (the implementation before the kernel): the same
+    law and the same order of sums, from the same standard normals."""
+    nf = gm._fast_s.size
+    s, left, right = gm.struct_s, gm._left, gm._right
+    sa = np.where(left >= 0, gm._fast_s[np.maximum(left, 0)], 0.0)
+    sb = np.where(right < nf, gm._fast_s[np.minimum(right, nf - 1)], np.inf)
+    inner = np.isfinite(sb)
+    w = np.where(inner, (s - sa) / np.where(inner, sb - sa, 1.0), 0.0)
+    w = np.where(inner & (sb > sa), w, 0.0)
+    merged, order = gm._merged, gm._merged_order
+    out = gm.structures.copy()
+    for p in range(2):
+        ds = np.diff(merged[order], prepend=0.0)
+        wm = np.empty(merged.size)
+        wm[order] = np.cumsum(z_pair[p] * np.sqrt(gm.params.atl_coefficient * tau * ds))
+        wf, ws = wm[:nf], wm[nf:]
+        wa = np.where(left >= 0, wf[np.maximum(left, 0)], 0.0)
+        wb = np.where(inner, wf[np.minimum(right, nf - 1)], 0.0)
+        d = gm.fast[p] - gm._fast_at_fill[p]
+        ya = np.where(left >= 0, d[np.maximum(left, 0)], 0.0)
+        yb = np.where(inner, d[np.minimum(right, nf - 1)], 0.0)
+        out[p] += (1.0 - w) * ya + w * yb + (ws - wa - w * (wb - wa))
+    return out
+
+
+def test_structure_fill_kernel_matches_the_numpy_law_bit_for_bit(short):
+    lat = short.lattice
+    gm = GroundMotion.for_lattice(GroundMotionParams(1e-16, 0.0), lat, 7)
+    for step in (1, 3, 2):
+        gm.advance_pulses(step)
+        tau = gm.time - gm._struct_time
+        state = gm._bridge_rng.bit_generator.state
+        z = [gm._bridge_rng.standard_normal(gm._merged.size) for _ in range(2)]
+        gm._bridge_rng.bit_generator.state = state  # the fill draws the same normals
+        want = _bridge_fill_reference(gm, tau, z)
+        sx, sy = gm.structure_offsets()
+        assert np.array_equal(sx, want[0]) and np.array_equal(sy, want[1])
+        assert np.any(sx != 0.0)
+
+
+def test_structure_correction_size_bound_covers_the_correction(short):
+    """The loss-free test uses a bound from the node values instead of the products: it must
+    never be below the largest reading correction the products give."""
+    cfg = load_machine_config("A", final_energy=20e9, ground_motion_atl=1e-16)
+    m = Machine(cfg, seed=2)  # the BPM resolution sets the refresh schedule (zero: a rebase every pulse)
+    rng = np.random.default_rng(3)
+    ratios = []
+    for _ in range(5):
+        for _ in range(int(rng.integers(2, 9))):
+            m.pulse()
+        mb = m.conditions._entry(m.condition).moving
+        if mb._struct_corr is None:  # rebased at this pulse: nothing to correct
+            continue
+        corr = mb._struct_corr.arrays()
+        exact = max(np.max(np.abs(corr[0])), np.max(np.abs(corr[1])))
+        assert mb.correction_size() >= exact > 0.0
+        ratios.append(mb.correction_size() / exact)
+        corr_bound = mb._struct_corr
+        corr_bound.size_bound = corr_bound.EXACT_ABOVE * 2  # above the threshold: the exact value
+        assert corr_bound.size() == exact
+    assert ratios, "no refreshed structure correction was seen"

@@ -82,8 +82,11 @@ class _NoErrorLayer:
     def applied_kicks(self, kx, ky):
         return kx, ky
 
-    def read(self, bx, by):
+    def read(self, bx, by, drift=None):
         return bx, by
+
+    def drift_now(self):
+        return None
 
 
 def _without_error_layer(m):

@@ -270,3 +270,46 @@ def test_final_truth_emittance_resumed_equals_a_full_track_to_the_bit(short_cfg)
     m.set_bunch_population(0.1 * m.condition.population)
     ex, ey, resume = m.final_truth_emittance(resume)  # another condition: its own beam matrices
     assert (ex, ey) == full_track(m)
+
+
+def _pulses_match(a, b):
+    return (np.array_equal(a.bpm_x, b.bpm_x, equal_nan=True) and np.array_equal(a.bpm_y, b.bpm_y, equal_nan=True)
+            and np.array_equal(a.valid, b.valid) and a.tracked == b.tracked and a.condition == b.condition
+            and np.array_equal(a.truth.emittance_y, b.truth.emittance_y, equal_nan=True)
+            and np.array_equal(a.truth.centroid_x, b.truth.centroid_x))
+
+
+@pytest.mark.parametrize("population_jitter", [0.0, 0.01])
+def test_deferred_pulses_have_the_bits_of_pulses_made_one_by_one(population_jitter):
+    """Machine.pulse(defer=True) + flush (the in-process interface's blocks, batched matrix
+    products) gives every pulse the bits it has when made alone: a moving machine with every
+    operational error, a test pattern, kick changes inside a block, a partial read; with
+    population jitter the pulses are tracked and the two kinds mix in one block."""
+    from clic_vacc.engine.profiles import load_profile
+    from clic_vacc.engine.test_pattern import TestBeam, TestPattern
+
+    prof = dict(load_profile("operational"), bunch_population_jitter=population_jitter, energy_jitter=0.0)
+
+    def make():
+        m = Machine(load_machine_config("A", final_energy=20e9, **prof), seed=3)
+        m.set_test_pattern(TestPattern(every=4, tests=(TestBeam(charge_ratio=0.1),)))
+        return m
+
+    one, block = make(), make()
+    rng = np.random.default_rng(0)
+    made_one, made_block = [], []
+    for blk in range(12):
+        upto = 40 if blk == 5 else None
+        for i in range(9):
+            if i == 4 and blk % 4 == 1:  # a kick change inside the block
+                k = rng.standard_normal(one.n_correctors) * 2e-7
+                one.set_corrector_kicks(k, -k)
+                block.set_corrector_kicks(k, -k)
+            made_one.append(one.pulse(upto_bpm=upto))
+            made_block.append(block.pulse(upto_bpm=upto, defer=True))
+            assert made_block[-1].bpm_x is None  # not read yet
+        block.flush()
+    assert all(_pulses_match(a, b) for a, b in zip(made_one, made_block))
+    tracked = sum(p.tracked for p in made_one)
+    assert (tracked == 0) if population_jitter == 0.0 else (tracked > 0)
+    assert sum(p.condition != one.condition for p in made_one) > 10  # test pulses among them

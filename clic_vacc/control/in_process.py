@@ -67,19 +67,19 @@ class InProcessMachine(MachineInterface):
     def acquire(self, n_pulses: int, upto_bpm: int | None = None) -> Acquisition:
         if n_pulses < 1:
             raise ValueError("n_pulses must be >= 1")
-        xs, ys, ids = [], [], []
-        valid = np.ones(self.layout.n_bpms, dtype=bool)
         want = self.state()
-        while len(xs) < n_pulses:
-            p, st, _ = self.control.pulse(upto_bpm=upto_bpm)
+        kept = []
+        while len(kept) < n_pulses:  # deferred: the block's products batched (Machine.flush)
+            p, st, _ = self.control.pulse(upto_bpm=upto_bpm, defer=True)
             self._pulses += 1
-            if st != want:  # a test pulse of a pattern: not under the state set (RosMachine discards it too)
-                continue
-            xs.append(p.bpm_x)
-            ys.append(p.bpm_y)
-            ids.append(p.pulse_id)
+            if st == want:  # else a test pulse of a pattern: not under the state set (RosMachine discards it too)
+                kept.append(p)
+        self.machine.flush()
+        valid = np.ones(self.layout.n_bpms, dtype=bool)
+        for p in kept:
             valid &= p.valid
-        return Acquisition.average(xs, ys, valid, want, ids)
+        return Acquisition.average([p.bpm_x for p in kept], [p.bpm_y for p in kept], valid, want,
+                                   [p.pulse_id for p in kept])
 
     def pulses_used(self) -> int:
         return self._pulses
@@ -93,18 +93,20 @@ class InProcessMachine(MachineInterface):
     def acquire_by_state(self, n_pulses: int) -> dict[MachineState, Acquisition]:
         if n_pulses < 1:
             raise ValueError("n_pulses must be >= 1")
-        groups: dict[MachineState, tuple[list, list, list, np.ndarray]] = {}
-        for _ in range(n_pulses):
-            p, st, _ = self.control.pulse()
-            g = groups.get(st)
-            if g is None:
-                g = groups[st] = ([], [], [], np.ones(self.layout.n_bpms, dtype=bool))
-            g[0].append(p.bpm_x)
-            g[1].append(p.bpm_y)
-            g[2].append(p.pulse_id)
-            g[3][:] &= p.valid
+        groups: dict[MachineState, list] = {}
+        for _ in range(n_pulses):  # deferred: the block's products batched (Machine.flush)
+            p, st, _ = self.control.pulse(defer=True)
+            groups.setdefault(st, []).append(p)
         self._pulses += n_pulses
-        return {st: Acquisition.average(xs, ys, valid, st, ids) for st, (xs, ys, ids, valid) in groups.items()}
+        self.machine.flush()
+        out = {}
+        for st, ps in groups.items():
+            valid = np.ones(self.layout.n_bpms, dtype=bool)
+            for p in ps:
+                valid &= p.valid
+            out[st] = Acquisition.average([p.bpm_x for p in ps], [p.bpm_y for p in ps], valid, st,
+                                          [p.pulse_id for p in ps])
+        return out
 
     def beam_account(self) -> dict:
         return self.machine.beam_account.as_dict()

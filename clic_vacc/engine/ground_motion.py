@@ -46,6 +46,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import kernels
 from .config import MachineConfig
 from .misalignment import Misalignment
 from .lattice import Lattice
@@ -73,13 +74,6 @@ class GroundMotionParams:
     @property
     def moving(self) -> bool:
         return self.atl_coefficient > 0.0 or self.vibration_rms > 0.0
-
-
-def _brownian_along(s: np.ndarray, variance_per_metre: float, rng: np.random.Generator) -> np.ndarray:
-    """Brownian motion along sorted positions s [m], pinned to 0 at s = 0: cumulative
-    independent Gaussian steps of variance variance_per_metre * ds."""
-    ds = np.diff(s, prepend=0.0)
-    return np.cumsum(rng.standard_normal(s.size) * np.sqrt(variance_per_metre * ds))
 
 
 class GroundMotion:
@@ -119,6 +113,15 @@ class GroundMotion:
         self._merged = np.concatenate([self._fast_s, self.struct_s])  # every element, for the bridges
         self._merged_order = np.argsort(self._merged, kind="stable")
         self._right = right  # nf: beyond the last fast element (free continuation)
+        # the bridges' geometry (positions only): interpolation weight of the right-hand fast
+        # element, whether a structure has one, and the merged elements' steps along s
+        sa = np.where(self._left >= 0, self._fast_s[np.maximum(self._left, 0)], 0.0)
+        sb = np.where(right < nf, self._fast_s[np.minimum(right, nf - 1)], np.inf)
+        inner = np.isfinite(sb)
+        w = np.where(inner, (self.struct_s - sa) / np.where(inner, sb - sa, 1.0), 0.0)
+        self._bridge_w = np.where(inner & (sb > sa), w, 0.0)
+        self._bridge_inner = inner
+        self._merged_ds = np.diff(self._merged[self._merged_order], prepend=0.0)
         self.time = 0.0  # machine time [s]
         self.fast = np.zeros((2, nf))  # ground position of the fast elements, sorted order [m]
         self.structures = np.zeros((2, ns))  # ground position of the structures at `_struct_time` [m]
@@ -172,28 +175,15 @@ class GroundMotion:
         tau = self.time - self._struct_time
         a = self.params.atl_coefficient
         if tau > 0.0 and a > 0.0 and self.struct_s.size:
-            nf = self._fast_s.size
-            s, left, right = self.struct_s, self._left, self._right
-            sa = np.where(left >= 0, self._fast_s[np.maximum(left, 0)], 0.0)
-            sb = np.where(right < nf, self._fast_s[np.minimum(right, nf - 1)], np.inf)
-            inner = np.isfinite(sb)
-            w = np.where(inner, (s - sa) / np.where(inner, sb - sa, 1.0), 0.0)
-            w = np.where(inner & (sb > sa), w, 0.0)
             # a fresh Brownian W along all elements; W(s) - W(a) - w (W(b) - W(a)) is a
             # Brownian bridge on [a, b] independent of W(a), W(b): added to the interpolation
             # of the fast elements' increments it is the exact conditional law, structures
-            # within one interval correlated as they must be
-            merged, order = self._merged, self._merged_order
+            # within one interval correlated as they must be (kernels.brownian_bridge_fill)
             for p in range(2):
-                wm = np.empty(merged.size)
-                wm[order] = _brownian_along(merged[order], a * tau, self._bridge_rng)
-                wf, ws = wm[:nf], wm[nf:]
-                wa = np.where(left >= 0, wf[np.maximum(left, 0)], 0.0)
-                wb = np.where(inner, wf[np.minimum(right, nf - 1)], 0.0)
-                d = self.fast[p] - self._fast_at_fill[p]
-                ya = np.where(left >= 0, d[np.maximum(left, 0)], 0.0)
-                yb = np.where(inner, d[np.minimum(right, nf - 1)], 0.0)
-                self.structures[p] += (1.0 - w) * ya + w * yb + (ws - wa - w * (wb - wa))
+                z = self._bridge_rng.standard_normal(self._merged.size)
+                kernels.brownian_bridge_fill(z, self._merged_ds, a * tau, self._merged_order, self._left, self._right,
+                                             self._bridge_inner, self._bridge_w, self.fast[p] - self._fast_at_fill[p],
+                                             self.structures[p])
             self._fast_at_fill = self.fast.copy()
         self._struct_time = self.time
         self.fills += 1

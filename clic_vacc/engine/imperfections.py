@@ -187,12 +187,19 @@ class OperationalErrors:
         self.last_beam = PulseBeam(offset, cond, factor, self)
         return self.last_beam
 
-    def read(self, bx: np.ndarray, by: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Noise-free BPM readings [m] from centroid - offset: drift subtracted, gain applied."""
+    def drift_now(self):
+        """The BPM offset drift of this moment (x, y) [m], a copy (None without drift): for a
+        pulse read later (Machine.pulse(defer=True))."""
+        return (self.drift_x.copy(), self.drift_y.copy()) if self.drift else None
+
+    def read(self, bx: np.ndarray, by: np.ndarray, drift=None) -> tuple[np.ndarray, np.ndarray]:
+        """Noise-free BPM readings [m] from centroid - offset: drift subtracted (`drift`: a
+        `drift_now` of the pulse's moment; default now), gain applied."""
         n = bx.size
         if self.drift:
-            bx = bx - self.drift_x[:n]
-            by = by - self.drift_y[:n]
+            dx, dy = (self.drift_x, self.drift_y) if drift is None else drift
+            bx = bx - dx[:n]
+            by = by - dy[:n]
         if self.bpm_gain_x is not None:
             bx = (1.0 + self.bpm_gain_x[:n]) * bx
             by = (1.0 + self.bpm_gain_y[:n]) * by

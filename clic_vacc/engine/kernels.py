@@ -383,6 +383,77 @@ def affine(base, resp_t, kicks, n, out):
 
 
 @njit(cache=True, nogil=True)
+def brownian_bridge_fill(z, ds, variance_per_metre, order, left, right, inner, w, d, out):
+    """One plane's structure fill (ground_motion.GroundMotion.structure_offsets), in place on out.
+
+    z: standard normals, one per element of the merged line (fast elements then structures)
+    taken in order along s; ds: the sorted elements' steps along s [m]; order: the sorted
+    position -> element index; left/right: each structure's bracketing fast elements (left -1:
+    the line start; right >= n_fast: none, free continuation); inner: it has a right one; w:
+    the right one's interpolation weight; d: the fast elements' motion since the last fill [m].
+    W = cumsum(z sqrt(variance ds)) is a Brownian along the line (the same sums, in the same
+    order, as numpy's cumsum); each structure moves by the interpolation of d plus the bridge
+    W(s) - W(a) - w (W(b) - W(a))."""
+    n = z.size
+    nf = n - out.size
+    wm = np.empty(n)
+    acc = 0.0
+    for k in range(n):
+        acc += z[k] * np.sqrt(variance_per_metre * ds[k])
+        wm[order[k]] = acc
+    for j in range(out.size):
+        wa = wm[left[j]] if left[j] >= 0 else 0.0
+        ya = d[left[j]] if left[j] >= 0 else 0.0
+        rb = min(right[j], nf - 1)
+        wb = wm[rb] if inner[j] else 0.0
+        yb = d[rb] if inner[j] else 0.0
+        out[j] += (1.0 - w[j]) * ya + w[j] * yb + (wm[nf + j] - wa - w[j] * (wb - wa))
+
+
+@njit(cache=True, nogil=True)
+def affine_many(base, resp_t, kicks, n, out):
+    """`affine` for a block of pulses at once: out[b, i] = base[b, i] + sum_q resp_t[q, i] kicks[b, q]
+    for i < n (base, kicks, out: one row per pulse).
+
+    Each element is summed in the same order as `affine` sums it (q = 0, 1, ...;
+    a zero kick adds nothing), so every row has the bits of its own `affine`
+    call; but each response row is read from memory once for the whole block
+    instead of once per pulse: the product is memory-bound (a full-A response
+    is 9 MB per plane, larger than the caches once several are in use), and a
+    block of pulses shares it."""
+    n_pulses = kicks.shape[0]
+    for b in range(n_pulses):
+        for i in range(n):
+            out[b, i] = base[b, i]
+    for q in range(kicks.shape[1]):
+        r = resp_t[q]
+        for b in range(n_pulses):
+            k = kicks[b, q]
+            if k != 0.0:
+                o = out[b]
+                for i in range(n):
+                    o[i] += r[i] * k
+
+
+@njit(cache=True, nogil=True)
+def affine_final_many(base, resp, kicks, out):
+    """`affine_final` for a block of pulses (base, out: (n_pulses, n_macro, 2); kicks (n_pulses, n_quad)),
+    each row with the bits of its own `affine_final` call (same order of the sums)."""
+    n_pulses, n_macro = base.shape[0], base.shape[1]
+    for b in range(n_pulses):
+        for m in range(n_macro):
+            for c in range(2):
+                out[b, m, c] = base[b, m, c]
+    for q in range(kicks.shape[1]):
+        for b in range(n_pulses):
+            k = kicks[b, q]
+            if k != 0.0:
+                for m in range(n_macro):
+                    for c in range(2):
+                        out[b, m, c] += k * resp[q, m, c]
+
+
+@njit(cache=True, nogil=True)
 def affine_final(base, resp, kicks, out):
     """out[m, c] = base[m, c] + sum_q kicks[q] resp[q, m, c]: final macroparticle coordinates."""
     n_macro = base.shape[0]

@@ -37,7 +37,8 @@ from .linear_model import ConditionCache
 from .machine_settings import MachineSettings
 from .misalignment import Misalignment
 from .optics import DesignOptics, design_optics
-from .pulse import NoiseFreePulses, Pulse, bpm_readings, final_emittance, final_truth_emittance, read_range, track
+from .pulse import (NoiseFreePulses, Pulse, bpm_readings, final_emittance, final_truth_emittance, read_range,
+                    resolve_pending, track)
 from .test_pattern import BeamAccount, TestPattern, TestPulses
 from .tracking import Tracker
 
@@ -102,6 +103,10 @@ class Machine(MachineSettings):
                                    longitudinal_wake=self.cfg.longitudinal_wake),
                          self.tracker.rf_scale, self.cfg.bunch_population)
         self._pulse_id = 0
+        self._deferred: list = []  # (Pulse, noise-free result or PendingLinear, BPM drift): pulse(defer=True)
+        # called with every pulse once its readings and truth are made, in pulse order (deferred
+        # or not): an observer of a run (studies, benches) that reads each pulse's truth
+        self.watchers: list = []
         self._design: DesignOptics | None = None
         self.tests = TestPulses(self.cfg.bunch_population, self.tracker.rf_scale)  # test pattern, beam account
         # the pulse paths, static or moving (ground motion, ground_motion.py), without the BPM noise
@@ -160,13 +165,25 @@ class Machine(MachineSettings):
 
     # ------------------------------------------------------------------- pulse
     def pulse(self, profile: bool = False, force_tracking: bool = False,
-              upto_bpm: int | None = None) -> Pulse:
+              upto_bpm: int | None = None, defer: bool = False) -> Pulse:
         """One machine pulse: noisy BPM readings + simulation truth.
 
         profile=True also returns the emittance at every BPM (full tracking).
         upto_bpm: read only BPMs 0..upto_bpm (a control system reading a BPM
         subset); the others read NaN and the final-emittance truth is NaN.
+        defer=True: the pulse happens now (machine time, settings, offsets,
+        jitter, drift, test pattern and beam account are this pulse's), but
+        its readings and truth (bpm_x, bpm_y, valid, truth: None until then)
+        are made by `flush()`, which a block of deferred pulses calls once: a
+        moving machine's linear pulses then share their matrix products
+        (pulse.resolve_pending), with the bits each would have alone, and the
+        BPM noise is drawn in pulse order as without deferral. A pulse without
+        defer flushes first. To see every pulse's readings or truth, whoever
+        asks for it, add a callable to `watchers` (not a wrapper of `pulse`:
+        a deferred pulse has no readings yet when it returns).
         """
+        if not defer:
+            self.flush()
         c, test_beam = self.tests.condition(self._pulse_id + 1, self._condition)
         nb = self.lattice.n_bpms
         upto_bpm, n_read = read_range(upto_bpm, nb)
@@ -177,13 +194,37 @@ class Machine(MachineSettings):
         if self.test_pattern.active:  # pulses alternate conditions under one revision
             key = None if key is None else key + (c,)
         kx, ky = self.errors.applied_kicks(self._kx, self._ky)
-        bx, by, trans, truth, tracked = self.noise_free.next(c, kx, ky, upto_bpm, n_read, profile, force_tracking, beam,
-                                                             key, self._pulse_id + 1, self.bpm_resolution)
-        bx, by = self.errors.read(bx, by)  # BPM offset drift and scale errors (unchanged without them)
-        rx, ry, valid = bpm_readings(bx, by, trans >= MIN_TRANSMISSION, nb, self.bpm_resolution, self._noise)
+        result = self.noise_free.next(c, kx, ky, upto_bpm, n_read, profile, force_tracking, beam,
+                                      key, self._pulse_id + 1, self.bpm_resolution, defer)
         self._pulse_id += 1
         self.tests.count(c, test_beam)
-        return Pulse(self._pulse_id, rx, ry, valid, c, truth, tracked)
+        if defer:
+            p = Pulse(self._pulse_id, None, None, None, c, None, isinstance(result, tuple) and result[4])
+            self._deferred.append((p, result, self.errors.drift_now()))
+            return p
+        return self._read(Pulse(self._pulse_id, None, None, None, c, None), result, None)
+
+    def _read(self, p: Pulse, result, drift) -> Pulse:
+        """Fill p's readings and truth from its noise-free result: BPM offset drift and scale
+        errors (unchanged without them), BPM noise, validity."""
+        bx, by, trans, truth, tracked = result
+        bx, by = self.errors.read(bx, by, drift)
+        rx, ry, valid = bpm_readings(bx, by, trans >= MIN_TRANSMISSION, self.lattice.n_bpms, self.bpm_resolution,
+                                     self._noise)
+        p.bpm_x, p.bpm_y, p.valid, p.truth, p.tracked = rx, ry, valid, truth, tracked
+        for watch in self.watchers:
+            watch(p)
+        return p
+
+    def flush(self) -> None:
+        """Make the readings and truth of the deferred pulses (pulse(defer=True)), in pulse order."""
+        if not self._deferred:
+            return
+        items, self._deferred = self._deferred, []
+        pending = [r for _, r, _ in items if not isinstance(r, tuple)]
+        done = iter(resolve_pending(pending) if pending else ())
+        for p, result, drift in items:
+            self._read(p, result if isinstance(result, tuple) else next(done), drift)
 
     def track_truth(self) -> tuple[kernels.BpmOut, kernels.BeamState]:
         """Full tracking with the applied settings (truth only, no noise): BPM

@@ -109,6 +109,9 @@ class StructureResponse:
                 u = np.stack([fin.x, fin.xp], 1) if p == 0 else np.stack([fin.y, fin.yp], 1)
                 self.final[p][j] = (u - f0[p]) / self.UNIT
         self.tracks = 2 * n
+        # per node the largest reading response [m/m]: sum_j |c_j| col_max[j] bounds a correction's
+        # largest reading without making it (StructureCorrection.size_bound)
+        self.col_max = [np.max(np.abs(r), axis=1, initial=0.0) for r in self.resp_t]
         # least-squares node values: every structure weighs on the two nodes around it
         # (hat weights 1 - w, w; beyond the end nodes the hat is constant, weight 1)
         s = lat.struct_s
@@ -125,6 +128,7 @@ class StructureResponse:
             np.add.at(band[0], j + 1, (1.0 - w) * w)
         band[1][band[1] == 0.0] = 1.0  # a node no structure sees keeps the value 0
         self._band = band
+        self._rhs_index = np.concatenate([self._node_a, self._node_b])  # the normal equations' right side
 
     def coefficients(self, d_struct) -> np.ndarray:
         """Node values [m] of a structure displacement d [m]: its least-squares fit by the
@@ -132,9 +136,9 @@ class StructureResponse:
         from scipy.linalg import solveh_banded
 
         d = np.asarray(d_struct, dtype=float)
-        rhs = np.zeros(self.node_s.size)
-        np.add.at(rhs, self._node_a, (1.0 - self._w) * d)
-        np.add.at(rhs, self._node_b, self._w * d)
+        # each node's sum over its structures, left weights then right, in structure order
+        rhs = np.bincount(self._rhs_index, np.concatenate([(1.0 - self._w) * d, self._w * d]),
+                          minlength=self.node_s.size)
         return solveh_banded(self._band, rhs)
 
     def add_readings(self, plane: int, d_struct, n: int, out: np.ndarray) -> None:
@@ -150,6 +154,61 @@ class StructureResponse:
         add = np.empty_like(u)
         kernels.affine_final(np.zeros_like(u), self.final[plane], c, add)
         u += add
+
+
+class StructureCorrection:
+    """One refresh's structure correction: the node values (x, y) [m] of the structures'
+    motion since the rebase, and its response (readings x, y [m], final (u, u') x, y)
+    made on first use (`arrays`) or batched with other refreshes' (`resolve_corrections`):
+    a block of deferred pulses (Machine.pulse(defer=True)) makes its refreshes' products
+    together, each with the bits of its own product. `size()` [m] bounds the largest reading
+    correction for the loss-free test: from the node values alone (sum_j |c_j| max_i |S_ji|,
+    either plane; on full A about 80 times the exact value) while that bound is at most
+    EXACT_ABOVE, so the test does not wait for the products; above it the exact largest
+    value (the products made now), so the bound's looseness moves the test by 10 um at most."""
+
+    EXACT_ABOVE = 1e-5  # [m]: 0.4 % of the 2.6 mm iris of machine A
+
+    __slots__ = ("sr", "coeffs", "size_bound", "_arrays")
+
+    def __init__(self, sr: StructureResponse, cx: np.ndarray, cy: np.ndarray):
+        self.sr, self.coeffs = sr, (cx, cy)
+        self.size_bound = float(max(np.dot(np.abs(cx), sr.col_max[0]), np.dot(np.abs(cy), sr.col_max[1])))
+        self._arrays = None
+
+    def size(self) -> float:
+        """A bound [m] on the largest reading correction (see the class)."""
+        if self.size_bound <= self.EXACT_ABOVE:
+            return self.size_bound
+        a = self.arrays()
+        return float(max(np.max(np.abs(a[0]), initial=0.0), np.max(np.abs(a[1]), initial=0.0)))
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(readings x, readings y, final x, final y) of the correction."""
+        if self._arrays is None:
+            resolve_corrections([self])
+        return self._arrays
+
+
+def resolve_corrections(corrections) -> None:
+    """Make the products of the StructureCorrections not made yet, batched per response
+    (kernels.affine_many / affine_final_many: each with the bits of its own product)."""
+    groups: dict = {}
+    for c in corrections:
+        if c is not None and c._arrays is None and all(c is not o for o in groups.get(id(c.sr), ())):
+            groups.setdefault(id(c.sr), []).append(c)
+    for members in groups.values():
+        sr, b = members[0].sr, len(members)
+        nb, fin_shape = sr.resp_t[0].shape[1], sr.final[0].shape[1:]
+        out = []
+        for p in range(2):
+            kicks = np.stack([c.coeffs[p] for c in members])
+            readings, final = np.empty((b, nb)), np.empty((b,) + fin_shape)
+            kernels.affine_many(np.zeros((b, nb)), sr.resp_t[p], kicks, nb, readings)
+            kernels.affine_final_many(np.zeros((b,) + fin_shape), sr.final[p], kicks, final)
+            out.append((readings, final))
+        for r, c in enumerate(members):
+            c._arrays = (out[0][0][r], out[1][0][r], out[0][1][r], out[1][1][r])
 
 
 class MovingBase:
@@ -175,7 +234,7 @@ class MovingBase:
         self.rebased_at = 0  # pulse index of the last rebase
         self.refreshes = 0
         self.refreshed_at = 0  # pulse index of the last structure-correction refresh
-        self._struct_corr = None  # (bpm x, bpm y, final x, final y) [m, rad] or None
+        self._struct_corr = None  # StructureCorrection of the last refresh, or None
 
     def rebase(self, mis: Misalignment, pulse_index: int = 0) -> None:
         """Re-track the zero-kick base with the offsets `mis` (one track, no aperture)."""
@@ -212,12 +271,20 @@ class MovingBase:
         bx, by = np.empty(n), np.empty(n)
         kernels.affine(self.base_x, self.lm.resp_x.T, kx, n, bx)
         kernels.affine(self.base_y, self.lm.resp_y.T, ky, n, by)
-        ref = self.reference
-        bx -= mis.bpm_dx[:n] - ref.bpm_dx[:n]
-        by -= mis.bpm_dy[:n] - ref.bpm_dy[:n]
-        if self._struct_corr is not None:
-            bx += self._struct_corr[0][:n]
-            by += self._struct_corr[1][:n]
+        return self.finish_readings(bx, by, mis, self.reference, self._struct_corr)
+
+    @staticmethod
+    def finish_readings(bx, by, mis: Misalignment, reference: Misalignment, struct_corr):
+        """The centroids from the base's affine product (bx, by, in place) minus the BPMs' motion
+        since the rebase (`reference`) plus the structure correction of the moment (`struct_corr`,
+        a StructureCorrection or None: the base's at the pulse; a deferred pulse keeps its own)."""
+        n = bx.size
+        bx -= mis.bpm_dx[:n] - reference.bpm_dx[:n]
+        by -= mis.bpm_dy[:n] - reference.bpm_dy[:n]
+        if struct_corr is not None:
+            corr = struct_corr.arrays()
+            bx += corr[0][:n]
+            by += corr[1][:n]
         return bx, by
 
     def final_coordinates(self, kicks_x, kicks_y, mis: Misalignment, total=None):
@@ -226,9 +293,15 @@ class MovingBase:
         ux, uy = np.empty_like(self.final_base_x), np.empty_like(self.final_base_y)
         kernels.affine_final(self.final_base_x, self.lm.final_resp_x, kx, ux)
         kernels.affine_final(self.final_base_y, self.lm.final_resp_y, ky, uy)
-        if self._struct_corr is not None:
-            ux += self._struct_corr[2]
-            uy += self._struct_corr[3]
+        return self.finish_final(ux, uy, self._struct_corr)
+
+    @staticmethod
+    def finish_final(ux, uy, struct_corr):
+        """The final bunch from the base's affine product (in place) plus the structure correction."""
+        if struct_corr is not None:
+            corr = struct_corr.arrays()
+            ux += corr[2]
+            uy += corr[3]
         return ux, uy
 
     def refresh_structures(self, mis: Misalignment, pulse_index: int = 0) -> None:
@@ -238,23 +311,17 @@ class MovingBase:
         self.refreshed_at = int(pulse_index)
         if self.structures is None:
             return
-        ref, sr, nb = self.reference, self.structures, self.base_x.size
-        corr = []
-        for p, d in ((0, mis.struct_dx - ref.struct_dx), (1, mis.struct_dy - ref.struct_dy)):
-            c = sr.coefficients(d)  # once per plane, for the readings and the final bunch
-            b, f = np.empty(nb), np.empty_like(self.final_base_x)
-            kernels.affine(np.zeros(nb), sr.resp_t[p], c, nb, b)
-            kernels.affine_final(np.zeros_like(f), sr.final[p], c, f)
-            corr.append((b, f))
-        self._struct_corr = (corr[0][0], corr[1][0], corr[0][1], corr[1][1])
+        ref, sr = self.reference, self.structures
+        # the node values now, the products when first read (batched over a deferred block)
+        self._struct_corr = StructureCorrection(sr, sr.coefficients(mis.struct_dx - ref.struct_dx),
+                                                sr.coefficients(mis.struct_dy - ref.struct_dy))
         self.refreshes += 1
 
     def correction_size(self) -> float:
-        """Largest structure correction of the readings [m] (the orbit's wake-driven motion
-        since the rebase, as far as the refresh knows it): part of the loss-free bound."""
-        if self._struct_corr is None:
-            return 0.0
-        return float(max(np.max(np.abs(self._struct_corr[0]), initial=0.0), np.max(np.abs(self._struct_corr[1]), initial=0.0)))
+        """A bound [m] on the largest structure correction of the readings (the orbit's
+        wake-driven motion since the rebase, as far as the refresh knows it;
+        StructureCorrection.size): part of the loss-free bound."""
+        return 0.0 if self._struct_corr is None else self._struct_corr.size()
 
     def structure_shift(self, mis: Misalignment) -> float:
         """Largest structure motion [m] since the rebase, either plane."""
@@ -353,6 +420,5 @@ def shared_structures(tracker: Tracker, lon: kernels.Longitudinal, e0: np.ndarra
     return got
 
 
-__all__ = ["shared_structures", "MovingBase", "StructureResponse", "block_error_bound", "block_pulses", "equivalent_kicks",
-           "refresh_schedule",
-           "structure_error_scale"]
+__all__ = ["shared_structures", "MovingBase", "StructureCorrection", "StructureResponse", "resolve_corrections",
+           "block_error_bound", "block_pulses", "equivalent_kicks", "refresh_schedule", "structure_error_scale"]

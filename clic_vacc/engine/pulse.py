@@ -185,13 +185,14 @@ def _make_moving(tracker: Tracker, static: Misalignment, mode: str, atl: float, 
 
 def moving_pulse(tracker: Tracker, cache: ConditionCache, static: Misalignment, ground, c: Condition, kx, ky,
                  upto_bpm: int | None, n_read: int, profile: bool, force_tracking: bool, pulse_index: int,
-                 mode: str, resolution: float, beam: PulseBeam | None = None, jitters=None):
+                 mode: str, resolution: float, beam: PulseBeam | None = None, jitters=None, defer: bool = False):
     """noise_free_pulse for a machine whose offsets move (`ground`: a GroundMotion already
     advanced to this pulse): from the condition's MovingBase (moving_base.py), rebased or
     refreshed on its schedule, where the loss-free bound proves it exact; else tracked with
     the offsets of the moment. `beam`: a jittered incoming beam, taken on the linear path
     only with `jitters` (a jitter_model.JitterModels) for its longitudinal jitter (an offset
-    alone is exact); else tracked at its own condition.
+    alone is exact); else tracked at its own condition. defer: a linear pulse's result is a
+    PendingLinear (its matrix products left for `resolve_pending`, batched with other pulses).
     -> (result, final, the offsets used [Misalignment])."""
     lat, cfg = tracker.lattice, tracker.cfg
     nb = lat.n_bpms
@@ -248,13 +249,15 @@ def moving_pulse(tracker: Tracker, cache: ConditionCache, static: Misalignment, 
             reach += jitter.reach(deltas)
         if reach + mb.error_bound < cfg.iris_radius:
             lm = mb.lm
+            spread = getattr(mb, "spread", None)
+            if spread is None:  # of the condition's energies only: once per moving base
+                spread = mb.spread = correlated_energy_spread(lm.final_energy, lm.weight, tracker.bunch.n_energies)
+            if defer and deltas is None:  # the products later, batched with the block's other pulses
+                return PendingLinear(tracker, c, mb, tkx, tky, mis, n_read, upto_bpm is None, beam, inc, spread), True, mis
             bx, by = mb.readings(kx, ky, mis, n_read, total=(tkx, tky))
             ux = uy = None
             if upto_bpm is None:
                 ux, uy = mb.final_coordinates(kx, ky, mis, total=(tkx, tky))
-            spread = getattr(mb, "spread", None)
-            if spread is None:  # of the condition's energies only: once per moving base
-                spread = mb.spread = correlated_energy_spread(lm.final_energy, lm.weight, tracker.bunch.n_energies)
             bx, by, truth = linear_truth(tracker, c, lm, bx, by, ux, uy, mis.bpm_dx, mis.bpm_dy, n_read, beam, inc,
                                          jitter, deltas, spread)
             return (bx, by, truth.transmission, truth, False), True, mis
@@ -274,6 +277,72 @@ def moving_pulse(tracker: Tracker, cache: ConditionCache, static: Misalignment, 
             mb.tracked_reach = (Reach(tkx, tky, got.cum_max), mb.structure_shift(mis) + mb.correction_size(),
                                 mb.rebases)
     return result, final, mis
+
+
+class PendingLinear:
+    """A moving machine's linear pulse whose matrix products are still to do (`resolve_pending`).
+
+    It keeps what the pulse's own moment fixed: the moving base's arrays, reference offsets
+    and structure correction as they were (a later rebase or refresh replaces them, never
+    changes them in place), the total kicks and the offsets of the pulse."""
+
+    __slots__ = ("tracker", "c", "lm", "base", "final_base", "reference", "struct_corr", "kicks", "mis", "n_read",
+                 "final", "beam", "inc", "spread")
+
+    def __init__(self, tracker, c, mb, tkx, tky, mis, n_read: int, final: bool, beam, inc, spread):
+        self.tracker, self.c, self.lm = tracker, c, mb.lm
+        self.base = (mb.base_x, mb.base_y)
+        self.final_base = (mb.final_base_x, mb.final_base_y)
+        self.reference, self.struct_corr = mb.reference, mb._struct_corr
+        self.kicks, self.mis, self.n_read, self.final = (tkx, tky), mis, int(n_read), bool(final)
+        self.beam, self.inc, self.spread = beam, inc, spread
+
+    def group(self):
+        """Pulses with the same key share their response matrices and shapes: one batched product."""
+        return id(self.lm), self.n_read, self.final
+
+
+def resolve_pending(items) -> list:
+    """The results (as noise_free_pulse's: bx, by, transmission, Truth, tracked) of PendingLinear
+    pulses, in their order: the affine products batched per group (kernels.affine_many: each
+    pulse with the bits of its own product), then each pulse finished as moving_pulse would."""
+    from .moving_base import MovingBase, resolve_corrections
+
+    resolve_corrections([it.struct_corr for it in items])  # the block's refreshes, batched
+    groups: dict = {}
+    for j, it in enumerate(items):
+        groups.setdefault(it.group(), []).append(j)
+    products = [None] * len(items)
+    for members in groups.values():
+        first = items[members[0]]
+        lm, n, b = first.lm, first.n_read, len(members)
+        out = []
+        for p, resp in ((0, lm.resp_x), (1, lm.resp_y)):
+            base = np.stack([items[j].base[p][:n] for j in members])
+            kicks = np.stack([items[j].kicks[p] for j in members])
+            o = np.empty((b, n))
+            kernels.affine_many(base, resp.T, kicks, n, o)
+            out.append(o)
+        fin = [None, None]
+        if first.final:
+            for p, resp in ((0, lm.final_resp_x), (1, lm.final_resp_y)):
+                base = np.stack([items[j].final_base[p] for j in members])
+                kicks = np.stack([items[j].kicks[p] for j in members])
+                f = np.empty_like(base)
+                kernels.affine_final_many(base, resp, kicks, f)
+                fin[p] = f
+        for r, j in enumerate(members):
+            products[j] = (out[0][r], out[1][r], None if fin[0] is None else fin[0][r],
+                           None if fin[1] is None else fin[1][r])
+    results = []
+    for it, (bx, by, ux, uy) in zip(items, products):
+        bx, by = MovingBase.finish_readings(bx, by, it.mis, it.reference, it.struct_corr)
+        if ux is not None:
+            ux, uy = MovingBase.finish_final(ux, uy, it.struct_corr)
+        bx, by, truth = linear_truth(it.tracker, it.c, it.lm, bx, by, ux, uy, it.mis.bpm_dx, it.mis.bpm_dy, it.n_read,
+                                     it.beam, it.inc, None, None, it.spread)
+        results.append((bx, by, truth.transmission, truth, False))
+    return results
 
 
 class NoiseFreePulses:
@@ -317,16 +386,17 @@ class NoiseFreePulses:
         return self.static if self.ground is None else self.ground.offsets(self.static)
 
     def next(self, c: Condition, kx, ky, upto_bpm: int | None, n_read: int, profile: bool, force_tracking: bool,
-             beam: PulseBeam | None, key, pulse_index: int, resolution: float):
+             beam: PulseBeam | None, key, pulse_index: int, resolution: float, defer: bool = False):
         """The next pulse, pulse_index (1, 2, ...), at condition c with applied kicks kx, ky [rad] and
         incoming beam `beam` (None: as set): (BPM centroids minus BPM offsets x, y, transmission,
         Truth, tracked). key: the repeat key (None: no repeat); resolution: the BPM resolution [m]
-        (a moving base's refresh schedule)."""
+        (a moving base's refresh schedule). defer: a moving machine's linear pulse may come back as a
+        PendingLinear (`resolve_pending` makes its result, batched with others)."""
         if self.ground is not None:
             self.ground.advance_pulses(1)
             return moving_pulse(self.tracker, self.cache, self.static, self.ground, c, kx, ky, upto_bpm, n_read,
                                 profile, force_tracking, pulse_index, self.moving_base, resolution, beam,
-                                self.jitters)[0]
+                                self.jitters, defer)[0]
         if (rep := self.cache.repeat(c, key)) is not None:
             bx, by, trans, truth, tracked = rep
             return bx, by, trans, truth.copy(), tracked

@@ -265,6 +265,7 @@ class _Observer:
         self.nominal = machine.cfg.bunch_population
         self.samples = {k: [] for k in SAMPLE_FIELDS}
         self.first = None
+        self._eps_set = {}  # sample pulse -> its 'as set' truth, taken at the pulse's moment (made)
         self._reset()
         self.sum_eps = 0.0
         self.delivered = 0
@@ -273,6 +274,17 @@ class _Observer:
 
     def _reset(self):
         self._eps, self._orbit, self._last, self._tests, self._lost = [], [], None, 0, 0
+
+    def made(self, p) -> None:
+        """At the moment of pulse p (its readings may come later, Machine.pulse(defer=True)):
+        at a sample pulse, the beam as set without jitter, from the machine as it is now."""
+        i = p.pulse_id
+        if i <= self.n_total and (i % self.every == 0 or i == self.n_total):
+            eps_set = None
+            if is_nominal(self.m.condition, self.nominal) and not self.run.dedicated:
+                e = self.m.final_truth_emittance()[1]
+                eps_set = float(e) if math.isfinite(e) else None
+            self._eps_set[i] = eps_set
 
     def __call__(self, p) -> None:
         i = p.pulse_id
@@ -299,10 +311,7 @@ class _Observer:
             self._flush(i)
 
     def _flush(self, i: int) -> None:
-        eps_set = None
-        if is_nominal(self.m.condition, self.nominal) and not self.run.dedicated:
-            e = self.m.final_truth_emittance()[1]
-            eps_set = float(e) if math.isfinite(e) else None
+        eps_set = self._eps_set.pop(i, None)
         row = dict(t_s=i / PULSE_RATE, eps_mean=float(np.mean(self._eps)) if self._eps else None,
                    eps_last=self._last, eps_set=eps_set,
                    orbit_rms_y=float(np.mean(self._orbit)) if self._orbit else None,
@@ -347,11 +356,12 @@ def run_operation_task(task: OperationTask | dict, cache_dir: str | None = None)
     obs = _Observer(m, run, n, max(1, int(round(task.sample_s * PULSE_RATE))))
     inner = m.pulse
 
-    def pulse(**kw):
+    def pulse(**kw):  # the moment of every pulse, whoever asks for it: the samples' 'as set' truth
         p = inner(**kw)
-        obs(p)
+        obs.made(p)
         return p
-    m.pulse = pulse  # every pulse of the run, whoever asks for it
+    m.pulse = pulse
+    m.watchers.append(obs)  # every pulse's readings and truth (made later for a deferred block)
     error = None
     try:
         run_strategy(iface, strategy, n, responses=st["responses"], dw=task.dw_settings(), run=run,
