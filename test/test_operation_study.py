@@ -104,11 +104,11 @@ def _short_machine(**over):
     return Machine(cfg, seed=1, noise_seed=7)
 
 
-def _model_responses(iface, method="DW"):
+def _model_responses(iface, strategy="DW-golden:10"):
     from clic_vacc.correction.feedback import measure_responses
 
-    s = CorrectionSettings(method=method, response="model")
-    conds = Strategy.parse("DW-golden:10").conditions(iface.layout.bpm_resolution, s)
+    s = CorrectionSettings(method="DW", response="model")
+    conds = Strategy.parse(strategy).conditions(iface.layout.bpm_resolution, s)
     return measure_responses(iface, s, conds)
 
 
@@ -134,21 +134,25 @@ def test_golden_line_holds_the_golden_orbit_of_a_drifting_machine():
 
 @pytest.mark.slow
 @pytest.mark.timeout(300)
-def test_dw_golden_closes_its_window_step_downstream():
-    """One DW window step on the misaligned static machine (20 cycles averaged, so only one step in the
-    run): alone (DW-feedback) its kick change runs on downstream of the window as an oscillation; beside
-    the line feedback (DW-golden) the orbit downstream of the window's correctors is brought back to the
-    golden orbit (to a tenth), while inside the span it moves to the step's new orbit."""
+@pytest.mark.parametrize("alone, lined", [("DW-feedback:10", "DW-golden:10"), ("DFS-online:10", "DFS-golden:10")])
+def test_window_step_beside_the_line_feedback_is_closed_downstream(alone, lined):
+    """One window step (DW, or the on-line DFS's per-mille DFS) on the misaligned static machine (20
+    cycles averaged, so only one step in the run): alone its kick change runs on downstream of the window
+    as an oscillation; beside the line feedback (DW-golden, DFS-golden) the orbit downstream of the
+    window's correctors is brought back to the golden orbit (to a tenth), while inside the span it moves
+    to the step's new orbit."""
     from clic_vacc.correction.solver import windows_for
 
     moved = {}
-    for name in ("DW-feedback:10", "DW-golden:10"):
+    for name in (alone, lined):
         iface = InProcessMachine(_short_machine())
-        resp = _model_responses(iface)
+        resp = _model_responses(iface, lined)
         g = iface.acquire(100)
         strategy = Strategy.parse(name, averages=20, gain=0.5)  # the same step in both
-        span = 10 * 2 * 20  # pulses until the first window step
-        run = run_strategy(iface, strategy, span + (300 if name == "DW-golden:10" else 0), responses=resp,
+        n_tests = len(strategy.correction_settings().terms(iface.layout.bpm_resolution))  # DW 2, DFS 1
+        span = 10 * n_tests * 20  # pulses until the first window step
+        closing = min(300, span - 10)  # the line feedback's pulses after the step, before the next one
+        run = run_strategy(iface, strategy, span + (closing if name == lined else 0), responses=resp,
                            golden=(g.x, g.y))
         assert run.steps == 1
         u = iface.acquire(100)
@@ -158,8 +162,8 @@ def test_dw_golden_closes_its_window_step_downstream():
         down = np.asarray(lay.bpm_s) > after + 1.0
         inside = (np.asarray(lay.bpm_s) > lay.corrector_s[corr[0]]) & (np.asarray(lay.bpm_s) < after)
         moved[name] = (float(np.sqrt(np.mean((u.y - g.y)[down] ** 2))), float(np.sqrt(np.mean((u.y - g.y)[inside] ** 2))))
-    free_down, free_in = moved["DW-feedback:10"]
-    line_down, line_in = moved["DW-golden:10"]
+    free_down, free_in = moved[alone]
+    line_down, line_in = moved[lined]
     assert free_down > 1e-6, moved  # the step is a real change (um), not noise
     assert line_down < 0.1 * free_down, moved
     assert line_in > 0.3 * free_in, moved  # the step itself is kept
@@ -260,4 +264,6 @@ def test_cli_default_strategies_are_the_study_defaults():
     args = build_parser().parse_args(["operation"])
     assert tuple(args.strategies.split(",")) == DEFAULT_STRATEGIES
     assert Strategy.parse("DW-golden:10").gain == 0.1 and Strategy.parse("DW-feedback:10").gain == 0.5
+    assert Strategy.parse("DFS-golden:10").gain == 0.1 and Strategy.parse("DFS-online:10").gain == 0.5
+    assert Strategy.parse("DFS-golden:10").correction_settings().method == "DFS"
     assert Strategy.parse("DW-golden:10", gain=0.3).gain == 0.3

@@ -48,6 +48,10 @@ reads their names):
   DFS of Pfingstner, Adli, Schulte, PRAB 20, 011006 (2017); a test pulse every k.
   Its weights are the procedure's, as for every strategy (the pilot in
   docs/operation.md shows what they and the inverse-noise-variance weights do).
+* ``DFS-golden:k``: that on-line DFS beside the golden-line feedback, as
+  DW-golden is the DW feedback beside it (the same line feedback, the same
+  window-step gain 0.1 by default, the same closing of each step downstream):
+  the 2017 scheme on the footing the DW feedback has here.
 
 The feedbacks take their responses from `responses` ({BeamCondition: (R_x, R_y)}
 full-line matrices [m/rad]), which the caller measures outside the run (the
@@ -66,22 +70,25 @@ from .feedback import FeedbackSettings, run_feedback
 from .loop import run_correction
 from .settings import NOMINAL, CorrectionSettings
 
-KINDS = ("none", "one-to-one", "golden-orbit", "golden-line", "periodic-DW", "DW-feedback", "DW-golden", "DFS-online")
+KINDS = ("none", "one-to-one", "golden-orbit", "golden-line", "periodic-DW", "DW-feedback", "DW-golden", "DFS-online",
+         "DFS-golden")
 DFS_ONLINE_DELTA = 1e-3  # per-mille energy change of the test beam (Pfingstner et al. 2017)
 ONE_TO_ONE_PULSES = 50  # nominal pulses averaged per one-to-one step (1 s at 50 Hz)
 ORBIT = ("one-to-one", "golden-orbit")  # the windowed orbit feedbacks (nominal pulses only)
 LINE_PULSES = 10  # pulses per step of the whole-line golden-orbit feedback (0.2 s at 50 Hz)
 LINE_GAIN = 0.5  # its gain beside DW (golden-line: the strategy's gain), the orbit feedbacks' gain
-PATTERNED = ("DW-feedback", "DW-golden", "DFS-online")  # a test pulse every k
+PATTERNED = ("DW-feedback", "DW-golden", "DFS-online", "DFS-golden")  # a test pulse every k
+LINED = ("DW-golden", "DFS-golden")  # window steps beside the whole-line golden-orbit feedback
 DEFAULT_PULSES = {"one-to-one": ONE_TO_ONE_PULSES, "golden-orbit": ONE_TO_ONE_PULSES,
                   "golden-line": LINE_PULSES}  # the orbit feedbacks: pulses per step, N of kind[:N]
 # DW-golden's window-step gain: at 0.5 its first steps took the static full A from 5.8e-8 to 2.2e-7 within
-# 10 s, at 0.1 they did not (one machine, docs/operation.md, "Why the DW feedback degraded full A")
+# 10 s, at 0.1 they did not (one machine, docs/operation.md, "Why the DW feedback degraded full A");
+# DFS-golden takes the same, so the two differ in their test beams only
 DW_GOLDEN_GAIN = 0.1
 CHUNK = 500  # nominal pulses per acquisition between corrections (memory only)
 # the name of each kind's parameter (error messages)
 _PARAM = {"one-to-one": "pulses", "golden-orbit": "pulses", "golden-line": "pulses", "periodic-DW": "period_s",
-          "DW-feedback": "every", "DW-golden": "every", "DFS-online": "every"}
+          "DW-feedback": "every", "DW-golden": "every", "DFS-online": "every", "DFS-golden": "every"}
 
 
 class StrategyError(ValueError):
@@ -90,10 +97,11 @@ class StrategyError(ValueError):
 
 @dataclass(frozen=True)
 class Strategy:
-    """One strategy: kind (KINDS) and its parameter; gain [1] (default 0.5; DW-golden's window
-    steps 0.1, its line feedback always 0.5) and averages (pattern cycles per step) of the feedbacks.
+    """One strategy: kind (KINDS) and its parameter; gain [1] (default 0.5; the window steps of
+    DW-golden and DFS-golden 0.1, their line feedback always 0.5) and averages (pattern cycles
+    per step) of the feedbacks.
 
-    every: a test pulse every `every` pulses (DW-feedback, DFS-online; >= 2);
+    every: a test pulse every `every` pulses (DW-feedback, DW-golden, DFS-online, DFS-golden; >= 2);
     period_s: machine time between the starts of two procedures [s] (periodic-DW; > 0);
     pulses: nominal pulses per one-to-one step (>= 2)."""
 
@@ -101,16 +109,16 @@ class Strategy:
     every: int | None = None
     period_s: float | None = None
     pulses: int | None = None
-    gain: float | None = None  # None: DW_GOLDEN_GAIN for DW-golden, else 0.5
+    gain: float | None = None  # None: DW_GOLDEN_GAIN for DW-golden and DFS-golden, else 0.5
     averages: int = 2
 
     def __post_init__(self):
         if self.gain is None:  # frozen: set once, here
-            object.__setattr__(self, "gain", DW_GOLDEN_GAIN if self.kind == "DW-golden" else 0.5)
+            object.__setattr__(self, "gain", DW_GOLDEN_GAIN if self.kind in LINED else 0.5)
         if self.kind not in KINDS:
             raise StrategyError(f"unknown strategy {self.kind!r}; known: {', '.join(KINDS)} "
-                                "(periodic-DW:T [s], DW-feedback:k, DW-golden:k, DFS-online:k, one-to-one[:N], golden-orbit[:N], "
-                                "golden-line[:N])")
+                                "(periodic-DW:T [s], DW-feedback:k, DW-golden:k, DFS-online:k, DFS-golden:k, one-to-one[:N], "
+                                "golden-orbit[:N], golden-line[:N])")
         if self.kind in PATTERNED:
             if self.every is None or isinstance(self.every, bool) or int(self.every) != self.every or self.every < 2:
                 raise StrategyError(f"{self.kind}: k (a test pulse every k pulses) must be an integer >= 2, "
@@ -127,7 +135,8 @@ class Strategy:
 
     @classmethod
     def parse(cls, text: str, **options) -> "Strategy":
-        """'none', 'one-to-one[:N]', 'periodic-DW:T', 'DW-feedback:k', 'DFS-online:k';
+        """'none', 'one-to-one[:N]', 'golden-orbit[:N]', 'golden-line[:N]', 'periodic-DW:T',
+        'DW-feedback:k', 'DW-golden:k', 'DFS-online:k', 'DFS-golden:k';
         options: gain, averages (StrategyError on anything else)."""
         unknown = set(options) - {"gain", "averages"}
         if unknown:
@@ -179,7 +188,7 @@ class Strategy:
             return dw
         if self.kind in DEFAULT_PULSES:
             return dataclasses.replace(dw, method="one-to-one", schedule=[])
-        if self.kind == "DFS-online":
+        if self.kind in ("DFS-online", "DFS-golden"):
             # the procedure's weights, as every strategy (docs/operation.md, the pilot: with the weight 100
             # chosen for a 1 % beam it steers nearly one-to-one; with the inverse-noise-variance weights
             # it follows the noise of the per-mille difference and the emittance grows)
@@ -267,7 +276,7 @@ def run_strategy(iface: MachineInterface, strategy: Strategy, duration_pulses: i
         missing = [c for c in need if c not in responses]
         if missing:
             raise KeyError(f"{strategy.name}: no response given for condition(s) {missing}")
-        if kind in ("golden-orbit", "golden-line", "DW-golden") and golden is None:
+        if kind in ("golden-orbit", "golden-line") + LINED and golden is None:
             raise StrategyError(f"{kind}: give the golden orbit (the corrected machine's readings)")
         given = dict(responses_from=lambda _iface, conds: {c: responses[c] for c in conds}, max_pulses=end - p0)
         if kind in ORBIT:
@@ -275,8 +284,8 @@ def run_strategy(iface: MachineInterface, strategy: Strategy, duration_pulses: i
                                   golden=golden if kind == "golden-orbit" else None, **given)
         elif kind == "golden-line":
             fb = FeedbackSettings(line_every=int(strategy.pulses), line_gain=strategy.gain, golden=golden, **given)
-        else:  # the patterned feedbacks; DW-golden with the line feedback beside it
-            line = dict(line_every=LINE_PULSES, line_gain=LINE_GAIN, golden=golden) if kind == "DW-golden" else {}
+        else:  # the patterned feedbacks; DW-golden and DFS-golden with the line feedback beside them
+            line = dict(line_every=LINE_PULSES, line_gain=LINE_GAIN, golden=golden) if kind in LINED else {}
             fb = FeedbackSettings(every=int(strategy.every), averages=int(strategy.averages), gain=strategy.gain,
                                   **line, **given)
 
@@ -291,5 +300,5 @@ def run_strategy(iface: MachineInterface, strategy: Strategy, duration_pulses: i
     return run
 
 
-__all__ = ["CHUNK", "DEFAULT_PULSES", "DFS_ONLINE_DELTA", "DW_GOLDEN_GAIN", "KINDS", "LINE_GAIN", "LINE_PULSES",
+__all__ = ["CHUNK", "DEFAULT_PULSES", "DFS_ONLINE_DELTA", "DW_GOLDEN_GAIN", "KINDS", "LINED", "LINE_GAIN", "LINE_PULSES",
            "ONE_TO_ONE_PULSES", "ORBIT", "PATTERNED", "Strategy", "StrategyError", "StrategyRun", "run_strategy"]

@@ -74,7 +74,7 @@ GOLDEN_PULSES = 100  # nominal pulses averaged for the golden orbit (the BPM noi
 # the DW feedback beside the whole-line orbit feedback (DW-golden) at the four fractions; the
 # window-step DW feedback alone (DW-feedback:k) degrades full A (docs/operation.md) and stays a named choice
 DEFAULT_STRATEGIES = ("none", "one-to-one", "golden-orbit", "golden-line", "periodic-DW:600", "DW-golden:10",
-                      "DW-golden:50", "DW-golden:200", "DW-golden:1000", "DFS-online:10")
+                      "DW-golden:50", "DW-golden:200", "DW-golden:1000", "DFS-online:10", "DFS-golden:10")
 SAMPLE_FIELDS = ("t_s", "eps_mean", "eps_last", "eps_set", "orbit_rms_y", "delivered", "tests", "lost")
 
 
