@@ -271,3 +271,47 @@ def test_bad_settings_are_refused(monkeypatch):
     monkeypatch.setenv(model_cache.ENV_MAX_MB, "-1")
     with pytest.raises(ValueError, match=model_cache.ENV_MAX_MB):
         model_cache.max_bytes()
+
+
+def test_structure_responses_come_from_disk_with_the_bits_of_a_build_whatever_machine_comes_first(cache):
+    """The moving base's structure responses (moving_base.shared_structures) are a property of the
+    design and condition: built on the aligned machine, so two machines of other seeds get the same
+    bits in either order; kept on disk, a later process (here: the in-process share emptied) reads
+    them instead of tracking 2 x 16 + 2 per quadrupole, and a corrupted file is rebuilt, not used."""
+    from clic_vacc.engine import moving_base as mb
+
+    cfg = load_machine_config("A", final_energy=20e9)
+
+    def structures(seed):
+        m = Machine(cfg, seed=seed)
+        lon, e0 = m.conditions.longitudinal(m.condition)
+        return mb.shared_structures(m.tracker, lon, e0, m.misalignment)
+
+    def as_arrays(got):
+        sr, hc, hr = got
+        return [*sr.resp_t, *sr.final, np.array([hc, hr])]
+
+    mb._SHARED_STRUCTURES.clear()
+    built0 = model_cache.stats["arrays_built"]
+    first = as_arrays(structures(1))
+    assert model_cache.stats["arrays_built"] == built0 + 1
+    files = sorted(cache.glob("s*.lm"))
+    assert len(files) == 1
+    mb._SHARED_STRUCTURES.clear()
+    read0 = model_cache.stats["arrays_read"]
+    again = structures(2)  # another machine, from disk
+    assert model_cache.stats["arrays_read"] == read0 + 1 and again[0].tracks == 0
+    assert all(same_bits(a, b) for a, b in zip(first, as_arrays(again)))
+    # built by the other machine first: the same bits
+    files[0].unlink()
+    mb._SHARED_STRUCTURES.clear()
+    assert all(same_bits(a, b) for a, b in zip(first, as_arrays(structures(2))))
+    # a damaged file is not used
+    data = bytearray(files[0].read_bytes())
+    data[-9] ^= 0xFF
+    files[0].write_bytes(bytes(data))
+    mb._SHARED_STRUCTURES.clear()
+    built1 = model_cache.stats["arrays_built"]
+    assert all(same_bits(a, b) for a, b in zip(first, as_arrays(structures(3))))
+    assert model_cache.stats["arrays_built"] == built1 + 1
+    mb._SHARED_STRUCTURES.clear()

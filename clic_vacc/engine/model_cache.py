@@ -32,7 +32,9 @@ others wait for it, then read). Machine A: 22 MB per condition (685
 correctors, 1712 BPMs, 155 macroparticles: 2 x 9.4 MB BPM responses,
 2 x 1.7 MB final responses); the directory is bounded
 (`CLIC_VACC_MODEL_CACHE_MB`, default 1024): beyond it the least recently
-used files go.
+used files go. The moving base's structure responses (moving_base.shared_structures,
+another design-and-condition property, 22 MB on full A) share the directory, format,
+lock and bound through `disk_arrays`, under their own key (a leading 's').
 
 Environment:
   CLIC_VACC_MODEL_CACHE     the directory (default $XDG_CACHE_HOME/clic_vacc/linear_models,
@@ -281,7 +283,11 @@ def _path(directory: str, key: str) -> str:
 
 def write_file(path: str, r: Responses, meta: dict | None = None) -> None:
     """Write r to path atomically (a temporary file in the same directory, then os.replace)."""
-    arrays = r.arrays()
+    write_arrays(path, r.key, r.arrays(), meta)
+
+
+def write_arrays(path: str, key: str, arrays: dict[str, np.ndarray], meta: dict | None = None) -> None:
+    """Write float64 arrays under `key` to path atomically (the format of the module docstring)."""
     specs, chunks, offset = [], [], 0
     for name, a in arrays.items():
         a = np.ascontiguousarray(a)
@@ -292,7 +298,7 @@ def write_file(path: str, r: Responses, meta: dict | None = None) -> None:
         chunks.append(a.tobytes())
         offset += a.nbytes
     payload = b"".join(chunks)
-    header = json.dumps(dict(format=FORMAT, key=r.key, arrays=specs, payload_bytes=len(payload),
+    header = json.dumps(dict(format=FORMAT, key=key, arrays=specs, payload_bytes=len(payload),
                              sha256=hashlib.sha256(payload).hexdigest(), meta=meta or {}),
                         sort_keys=True).encode()
     header += b" " * ((-(len(MAGIC) + 8 + len(header))) % 64)  # the payload 64-byte aligned in the file
@@ -310,6 +316,13 @@ def write_file(path: str, r: Responses, meta: dict | None = None) -> None:
 
 def read_file(path: str, key: str) -> Responses | None:
     """The responses in path if it is a whole, valid file of this key; else None."""
+    arrays = read_arrays(path, key, [f.name for f in dataclasses.fields(Responses) if f.name != "key"])
+    return None if arrays is None else Responses.from_arrays(key, arrays)
+
+
+def read_arrays(path: str, key: str, names) -> dict[str, np.ndarray] | None:
+    """The float64 arrays `names` in path if it is a whole, valid file of this key with exactly
+    these arrays; else None (read-only views of one aligned buffer)."""
     try:
         with open(path, "rb") as fh:
             data = np.empty(os.fstat(fh.fileno()).st_size, np.uint8)  # aligned, unlike a bytes object
@@ -331,7 +344,7 @@ def read_file(path: str, key: str) -> Responses | None:
         payload = data[start:]
         if header.get("payload_bytes") != len(payload) or hashlib.sha256(payload).hexdigest() != header.get("sha256"):
             return None
-        names = [f.name for f in dataclasses.fields(Responses) if f.name != "key"]
+        names = list(names)
         specs = {s["name"]: s for s in header["arrays"]}
         if sorted(specs) != sorted(names):
             return None
@@ -345,7 +358,7 @@ def read_file(path: str, key: str) -> Responses | None:
             if dt != np.float64 or count * dt.itemsize != s["nbytes"] or off % 8 or off + s["nbytes"] > len(payload):
                 return None
             arrays[name] = payload[off:off + s["nbytes"]].view(dt).reshape(shape)
-        return Responses.from_arrays(key, arrays)
+        return arrays
     except (ValueError, KeyError, TypeError, AttributeError, UnicodeDecodeError):
         return None
 
@@ -409,7 +422,7 @@ _live: "weakref.WeakValueDictionary[str, Responses]" = weakref.WeakValueDictiona
 _recent: "OrderedDict[str, Responses]" = OrderedDict()  # the last few, held here
 _building: dict[str, threading.Lock] = {}
 _warned: set[str] = set()
-stats = dict(built=0, read=0, shared=0, written=0, rejected=0)  # counts, for tests and benchmarks
+stats = dict(built=0, read=0, shared=0, written=0, rejected=0, arrays_read=0, arrays_built=0)  # for tests, benches
 
 
 def clear_memory() -> None:
@@ -502,6 +515,43 @@ def _from_disk_or_build(tracker, lon, e0, key: str) -> Responses:
             _warn_once(f"cannot write {path}", exc)
     _evict(directory, keep=key)
     return r
+
+
+def disk_arrays(key: str, names, build, meta: dict | None = None) -> dict[str, np.ndarray]:
+    """Arrays of another deterministic build (a design's structure responses, moving_base.py)
+    through the same directory, files, lock and bound as the responses: read if a valid file
+    of `key` holds exactly `names`, else `build()` (a dict of float64 arrays; the
+    same bits wherever it runs), written for the next process. Counted in `stats` as
+    'arrays_read' / 'arrays_built'."""
+    directory = cache_dir()
+    if directory is not None:
+        try:
+            os.makedirs(directory, exist_ok=True)
+        except OSError as exc:
+            _warn_once(f"cannot create {directory}", exc)
+            directory = None
+    if directory is None:
+        with _lock:
+            stats["arrays_built"] += 1
+        return build()
+    path = _path(directory, key)
+    with _file_lock(directory, key):  # another process may be building it: wait, then read
+        got = read_arrays(path, key, names) if os.path.exists(path) else None
+        if got is not None:
+            with _lock:
+                stats["arrays_read"] += 1
+            with contextlib.suppress(OSError):
+                os.utime(path)
+            return got
+        got = build()
+        with _lock:
+            stats["arrays_built"] += 1
+        try:
+            write_arrays(path, key, got, meta)
+        except OSError as exc:
+            _warn_once(f"cannot write {path}", exc)
+    _evict(directory, keep=key)
+    return got
 
 
 def _read(path: str, key: str, count_rejected: bool = True) -> Responses | None:

@@ -85,7 +85,9 @@ class StructureResponse:
     UNIT = 1e-6  # [m] amplitude of the tracked patterns (linear: divided out)
 
     def __init__(self, tracker: Tracker, lon: kernels.Longitudinal, e0: np.ndarray, mis: Misalignment,
-                 every: int = 1):
+                 every: int = 1, tracked: dict | None = None):
+        """tracked: the tracked responses of an earlier build of this design and condition
+        (`arrays()`: from the disk cache, shared_structures) instead of tracking them here."""
         lat = tracker.lattice
         self.every = int(every)
         if self.every < 1:
@@ -94,21 +96,28 @@ class StructureResponse:
         if lat.n_structures and lat.struct_s.max() > nodes[-1]:
             nodes = np.append(nodes, lat.struct_s.max())
         self.node_s = nodes
-        zero = np.zeros(lat.n_quads)
-        base, fin0, _ = tracker.track(lon, e0, zero, zero, mis, aperture=1e300, track_sigma=False)
         n, nb, nm = nodes.size, lat.n_bpms, tracker.n_macro
-        self.resp_t = [np.zeros((n, nb)), np.zeros((n, nb))]  # node-major: kernels.affine
-        self.final = [np.zeros((n, nm, 2)), np.zeros((n, nm, 2))]
-        f0 = (np.stack([fin0.x, fin0.xp], 1), np.stack([fin0.y, fin0.yp], 1))
-        for j in range(n):
-            hat = np.interp(lat.struct_s, nodes, np.eye(1, n, j)[0]) * self.UNIT
-            for p, field in ((0, "struct_dx"), (1, "struct_dy")):
-                moved = Misalignment(*mis._replace(**{field: getattr(mis, field) + hat}))
-                out, fin, _ = tracker.track(lon, e0, zero, zero, moved, aperture=1e300, track_sigma=False)
-                self.resp_t[p][j] = ((out.x - base.x) if p == 0 else (out.y - base.y)) / self.UNIT
-                u = np.stack([fin.x, fin.xp], 1) if p == 0 else np.stack([fin.y, fin.yp], 1)
-                self.final[p][j] = (u - f0[p]) / self.UNIT
-        self.tracks = 2 * n
+        if tracked is not None:
+            self.resp_t = [tracked["resp_t_x"], tracked["resp_t_y"]]
+            self.final = [tracked["final_x"], tracked["final_y"]]
+            if self.resp_t[0].shape != (n, nb) or self.final[0].shape != (n, nm, 2):
+                raise ValueError("StructureResponse: tracked responses of another shape")
+            self.tracks = 0
+        else:
+            zero = np.zeros(lat.n_quads)
+            base, fin0, _ = tracker.track(lon, e0, zero, zero, mis, aperture=1e300, track_sigma=False)
+            self.resp_t = [np.zeros((n, nb)), np.zeros((n, nb))]  # node-major: kernels.affine
+            self.final = [np.zeros((n, nm, 2)), np.zeros((n, nm, 2))]
+            f0 = (np.stack([fin0.x, fin0.xp], 1), np.stack([fin0.y, fin0.yp], 1))
+            for j in range(n):
+                hat = np.interp(lat.struct_s, nodes, np.eye(1, n, j)[0]) * self.UNIT
+                for p, field in ((0, "struct_dx"), (1, "struct_dy")):
+                    moved = Misalignment(*mis._replace(**{field: getattr(mis, field) + hat}))
+                    out, fin, _ = tracker.track(lon, e0, zero, zero, moved, aperture=1e300, track_sigma=False)
+                    self.resp_t[p][j] = ((out.x - base.x) if p == 0 else (out.y - base.y)) / self.UNIT
+                    u = np.stack([fin.x, fin.xp], 1) if p == 0 else np.stack([fin.y, fin.yp], 1)
+                    self.final[p][j] = (u - f0[p]) / self.UNIT
+            self.tracks = 2 * n
         # per node the largest reading response [m/m]: sum_j |c_j| col_max[j] bounds a correction's
         # largest reading without making it (StructureCorrection.size_bound)
         self.col_max = [np.max(np.abs(r), axis=1, initial=0.0) for r in self.resp_t]
@@ -129,6 +138,10 @@ class StructureResponse:
         band[1][band[1] == 0.0] = 1.0  # a node no structure sees keeps the value 0
         self._band = band
         self._rhs_index = np.concatenate([self._node_a, self._node_b])  # the normal equations' right side
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The tracked responses (what `tracked` takes back)."""
+        return dict(resp_t_x=self.resp_t[0], resp_t_y=self.resp_t[1], final_x=self.final[0], final_y=self.final[1])
 
     def coefficients(self, d_struct) -> np.ndarray:
         """Node values [m] of a structure displacement d [m]: its least-squares fit by the
@@ -396,24 +409,56 @@ def refresh_schedule(atl_coefficient: float, h_coherent: float, h_residual: floa
 
 
 # Structure responses and their error scales depend only on the design and the condition (linear in
-# every offset): shared by every machine of a process, keyed like the linear-model responses.
+# every offset): shared by every machine of a process, keyed like the linear-model responses, and
+# across processes through the linear-model cache's directory (model_cache.disk_arrays).
 _SHARED_STRUCTURES: dict = {}
 MAX_SHARED_STRUCTURES = 8
+STRUCTURE_FORMAT = 1
+_ARRAY_NAMES = ("resp_t_x", "resp_t_y", "final_x", "final_y", "error_scales")
+
+
+def structure_key(tracker: Tracker, lon: kernels.Longitudinal, e0: np.ndarray) -> str:
+    """The disk key of a design's structure responses under one condition: the linear-model
+    key (every input of the line and the condition, the engine's code) and this module's source."""
+    import hashlib
+    import os
+
+    from . import model_cache
+
+    with open(os.path.abspath(__file__), "rb") as fh:
+        src = hashlib.sha256(fh.read()).hexdigest()
+    text = f"structure responses {STRUCTURE_FORMAT}; {model_cache.response_key(tracker, lon, e0)}; moving_base {src}"
+    return "s" + hashlib.sha256(text.encode()).hexdigest()
 
 
 def shared_structures(tracker: Tracker, lon: kernels.Longitudinal, e0: np.ndarray,
                       mis: Misalignment) -> tuple[StructureResponse, float, float]:
-    """(StructureResponse, h_coherent, h_residual) of this design and condition, built on
-    first use (2 tracks per quadrupole plus 2 x 16 for the error scales) and shared in-process."""
+    """(StructureResponse, h_coherent, h_residual) of this design and condition: built on
+    first use on the aligned machine (2 tracks per quadrupole plus 2 x 16 for the error
+    scales; `mis` gives only the shapes), shared in-process, and kept on disk for the next
+    process (the same bits as a build; about 22 MB on full A)."""
     from . import model_cache
 
     key = model_cache.response_key(tracker, lon, e0)
     got = _SHARED_STRUCTURES.get(key)
     if got is None:
-        sr = StructureResponse(tracker, lon, e0, mis)
-        h_coherent = structure_error_scale(tracker, lon, e0, mis)
-        h_residual = structure_error_scale(tracker, lon, e0, mis, structures=sr)
-        got = (sr, h_coherent, h_residual)
+        built = {}
+        # on the aligned machine: the responses are linear in every offset, so any machine's would do,
+        # but these are the same bits whichever machine (or task, or process) comes first
+        aligned = Misalignment(*(np.zeros_like(a) for a in mis))
+
+        def build():
+            sr = built["sr"] = StructureResponse(tracker, lon, e0, aligned)
+            h = [structure_error_scale(tracker, lon, e0, aligned),
+                 structure_error_scale(tracker, lon, e0, aligned, structures=sr)]
+            return dict(sr.arrays(), error_scales=np.array(h, dtype=float))
+
+        lat = tracker.lattice
+        arrays = model_cache.disk_arrays(structure_key(tracker, lon, e0), _ARRAY_NAMES, build,
+                                         meta=dict(kind="structure responses", machine=tracker.cfg.name,
+                                                   n_quads=lat.n_quads, n_bpms=lat.n_bpms))
+        sr = built.get("sr") or StructureResponse(tracker, lon, e0, aligned, tracked=arrays)
+        got = (sr, float(arrays["error_scales"][0]), float(arrays["error_scales"][1]))
         _SHARED_STRUCTURES[key] = got
         while len(_SHARED_STRUCTURES) > MAX_SHARED_STRUCTURES:
             del _SHARED_STRUCTURES[next(iter(_SHARED_STRUCTURES))]
@@ -421,4 +466,5 @@ def shared_structures(tracker: Tracker, lon: kernels.Longitudinal, e0: np.ndarra
 
 
 __all__ = ["shared_structures", "MovingBase", "StructureCorrection", "StructureResponse", "resolve_corrections",
-           "block_error_bound", "block_pulses", "equivalent_kicks", "refresh_schedule", "structure_error_scale"]
+           "block_error_bound", "block_pulses", "equivalent_kicks", "refresh_schedule", "structure_error_scale",
+           "structure_key"]
