@@ -95,7 +95,7 @@ NODE_PARAMS: dict[str, tuple[Any, str, tuple | None]] = {
     "feedback_every": (10, "feedback: a test pulse every this many pulses", (2, 1000000)),
     "feedback_averages": (2, "feedback: pattern cycles averaged per window step", (1, 100000)),
     "feedback_gain": (0.3, "feedback: fraction of each window's solution applied", (0.001, 1.0)),
-    "feedback_line_every": (0, "feedback: 0, or pulses per step of a whole-line orbit feedback beside the window "
+    "feedback_line_every": (0, "feedback: 0, or pulses (>= 2) per step of a whole-line orbit feedback beside the window "
                             "steps, toward the golden orbit (the nominal readings averaged at start); each window "
                             "step moves the golden orbit over its correctors' span only (DW-golden)", (0, 1000000)),
     "feedback_line_gain": (0.5, "feedback: gain of the whole-line orbit feedback", (0.001, 1.0)),
@@ -157,7 +157,12 @@ def settings_from_node(node: Node):
                 raise ValueError(f"schedule must be a YAML list, got {values['schedule']!r}")
             values["schedule"] = sched
         values = {k: v for k, v in values.items() if k in fields}
-        return CorrectionSettings.from_dict(values), opts
+        settings = CorrectionSettings.from_dict(values)
+        if opts["mode"] == "feedback" and opts["feedback_line_every"] == 1 and settings.method != "one-to-one":
+            # refused here, before the node touches the machine (run_feedback refuses it too, later)
+            raise ValueError(f"feedback_line_every must be 0 or >= 2 pulses beside the test beams of "
+                             f"{settings.method!r} (a test pulse pairs with nominal pulses of its own kicks)")
+        return settings, opts
     except (ValueError, TypeError, yaml.YAMLError) as exc:
         raise BadParameters(f"bad parameters: {exc}") from None
 

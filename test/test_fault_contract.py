@@ -470,10 +470,15 @@ def test_bad_configuration_exits_2(tmp_path, case):
     assert word in text, text
 
 
-def test_dw_corrector_bad_setting_exits_2(tmp_path):
-    done = _run_node(tmp_path, "dw_corrector", dict(method="XX", timeout_s=1.0, linger_s=0.0))
+@pytest.mark.parametrize("params, word", [(dict(method="XX"), "XX"),
+                                           (dict(mode="feedback", feedback_line_every=1), "feedback_line_every")])
+def test_dw_corrector_bad_setting_exits_2(tmp_path, params, word):
+    """A bad method, or a line feedback of one pulse a step beside DW's test beams (no test pulse
+    would ever have a nominal partner of its kicks): exit 2 with the reason, before any machine."""
+    done = _run_node(tmp_path, "dw_corrector", dict(params, timeout_s=1.0, linger_s=0.0))
     text = done.stdout + done.stderr
     assert done.returncode == 2 and "bad parameters" in text and "Traceback" not in text, text
+    assert word in text, text
 
 
 # ------------------------------------------------------------------ throttled logs and the start-up rule
