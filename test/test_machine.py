@@ -313,3 +313,64 @@ def test_deferred_pulses_have_the_bits_of_pulses_made_one_by_one(population_jitt
     tracked = sum(p.tracked for p in made_one)
     assert (tracked == 0) if population_jitter == 0.0 else (tracked > 0)
     assert sum(p.condition != one.condition for p in made_one) > 10  # test pulses among them
+
+
+def test_a_deferred_block_interrupted_in_its_flush_loses_no_pulse_and_makes_none_twice(monkeypatch):
+    """Machine.flush that raises (a watcher's error, or in the batched products) leaves the pulses
+    not read yet deferred: the next flush reads them, in order, with the bits and the BPM noise
+    they have when made one by one, and every watcher sees every pulse once."""
+    from clic_vacc.engine import machine as machine_module
+
+    cfg = load_machine_config("A", final_energy=20e9, ground_motion_atl=1e-16)
+
+    class Fault(Exception):
+        pass
+
+    def make():
+        m = Machine(cfg, seed=2)
+        seen = []
+
+        def watch(p):
+            seen.append(p.pulse_id)
+            if p.pulse_id in (3, 9):
+                raise Fault(p.pulse_id)
+        m.watchers.append(watch)
+        return m, seen
+
+    one, seen_one = make()
+    made_one = []
+    for _ in range(12):
+        try:
+            made_one.append(one.pulse())
+        except Fault:
+            made_one.append(one._pulse_id)  # the pulse is made and read; only its watcher failed
+    made_one[2] = made_one[8] = None
+
+    block, seen_block = make()
+    made_block = [block.pulse(defer=True) for _ in range(6)]
+    with pytest.raises(Fault):
+        block.flush()  # pulse 3's watcher
+    assert made_block[3].bpm_x is None  # not read yet, still deferred
+    block.flush()
+    real = machine_module.resolve_pending
+    calls = []
+
+    def failing_once(items):
+        calls.append(len(items))
+        if len(calls) == 1:
+            raise Fault("products")
+        return real(items)
+    monkeypatch.setattr(machine_module, "resolve_pending", failing_once)
+    made_block += [block.pulse(defer=True) for _ in range(6)]
+    with pytest.raises(Fault):
+        block.flush()  # in the products: nothing read
+    assert all(p.bpm_x is None for p in made_block[6:])
+    with pytest.raises(Fault):
+        block.flush()  # pulse 9's watcher
+    block.flush()
+    assert calls[0] > 0  # the moving machine's linear pulses were batched
+    assert seen_block == seen_one == list(range(1, 13))
+    for i, (a, b) in enumerate(zip(made_one, made_block)):
+        if a is not None:
+            assert _pulses_match(a, b), i
+    assert block.flush() is None and not block._deferred

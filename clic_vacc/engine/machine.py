@@ -217,14 +217,25 @@ class Machine(MachineSettings):
         return p
 
     def flush(self) -> None:
-        """Make the readings and truth of the deferred pulses (pulse(defer=True)), in pulse order."""
+        """Make the readings and truth of the deferred pulses (pulse(defer=True)), in pulse order.
+        If it raises (a watcher's error), the pulses not read yet stay deferred for the next flush:
+        none is lost, none made twice."""
         if not self._deferred:
             return
         items, self._deferred = self._deferred, []
-        pending = [r for _, r, _ in items if not isinstance(r, tuple)]
-        done = iter(resolve_pending(pending) if pending else ())
-        for p, result, drift in items:
-            self._read(p, result if isinstance(result, tuple) else next(done), drift)
+        try:
+            pending = [r for _, r, _ in items if not isinstance(r, tuple)]
+            done = iter(resolve_pending(pending) if pending else ())
+            items = [(p, r if isinstance(r, tuple) else next(done), d) for p, r, d in items]
+        except BaseException:  # nothing read: the block stays deferred, whole and in order
+            self._deferred = items + self._deferred
+            raise
+        for k, (p, result, drift) in enumerate(items):
+            try:
+                self._read(p, result, drift)
+            except BaseException:  # (a watcher's error) the pulses not read yet stay deferred, resolved
+                self._deferred = items[k + (p.truth is not None):] + self._deferred
+                raise
 
     def track_truth(self) -> tuple[kernels.BpmOut, kernels.BeamState]:
         """Full tracking with the applied settings (truth only, no noise): BPM
