@@ -315,3 +315,27 @@ def test_structure_responses_come_from_disk_with_the_bits_of_a_build_whatever_ma
     assert all(same_bits(a, b) for a, b in zip(first, as_arrays(structures(3))))
     assert model_cache.stats["arrays_built"] == built1 + 1
     mb._SHARED_STRUCTURES.clear()
+
+
+def test_structure_key_follows_the_positions_the_structure_build_reads():
+    """The structure build reads the quadrupole and structure positions itself (hat nodes and
+    weights, the error scales' steps along s), beside the tracks the linear-model key covers:
+    a change of either is another key, even where the compiled line is the same."""
+    from clic_vacc.engine import moving_base as mb
+
+    m = Machine(load_machine_config("A", final_energy=20e9), seed=1)
+    lat = m.tracker.lattice
+    lat.compiled(m.cfg.wake_kicks)  # compiled and kept: the tracks (and the linear-model key) stay the same
+    lon, e0 = m.conditions.longitudinal(m.condition)
+    key, lin = mb.structure_key(m.tracker, lon, e0), model_cache.response_key(m.tracker, lon, e0)
+    assert mb.structure_key(m.tracker, lon, e0) == key  # deterministic
+    for name in ("struct_s", "quad_s"):
+        before = getattr(lat, name)
+        moved = before.copy()
+        moved[len(moved) // 2] += 0.05  # one element 5 cm along s: other hat weights or nodes
+        setattr(lat, name, moved)
+        try:
+            assert model_cache.response_key(m.tracker, lon, e0) == lin
+            assert mb.structure_key(m.tracker, lon, e0) != key, name
+        finally:
+            setattr(lat, name, before)

@@ -409,7 +409,7 @@ def refresh_schedule(atl_coefficient: float, h_coherent: float, h_residual: floa
 
 
 # Structure responses and their error scales depend only on the design and the condition (linear in
-# every offset): shared by every machine of a process, keyed like the linear-model responses, and
+# every offset): shared by every machine of a process, keyed by `structure_key` (the linear-model key and more), and
 # across processes through the linear-model cache's directory (model_cache.disk_arrays).
 _SHARED_STRUCTURES: dict = {}
 MAX_SHARED_STRUCTURES = 8
@@ -419,7 +419,9 @@ _ARRAY_NAMES = ("resp_t_x", "resp_t_y", "final_x", "final_y", "error_scales")
 
 def structure_key(tracker: Tracker, lon: kernels.Longitudinal, e0: np.ndarray) -> str:
     """The disk key of a design's structure responses under one condition: the linear-model
-    key (every input of the line and the condition, the engine's code) and this module's source."""
+    key (every input of the line and the condition, the engine's code), this module's source
+    and the positions the build reads beside the tracks (the hat nodes at the quadrupoles, the
+    structures on them and the error scales' Brownian steps along s)."""
     import hashlib
     import os
 
@@ -427,8 +429,13 @@ def structure_key(tracker: Tracker, lon: kernels.Longitudinal, e0: np.ndarray) -
 
     with open(os.path.abspath(__file__), "rb") as fh:
         src = hashlib.sha256(fh.read()).hexdigest()
-    text = f"structure responses {STRUCTURE_FORMAT}; {model_cache.response_key(tracker, lon, e0)}; moving_base {src}"
-    return "s" + hashlib.sha256(text.encode()).hexdigest()
+    h = hashlib.sha256(f"structure responses {STRUCTURE_FORMAT}; {model_cache.response_key(tracker, lon, e0)}; "
+                       f"moving_base {src}".encode())
+    lat = tracker.lattice
+    for name, v in (("quad_s", lat.quad_s), ("struct_s", lat.struct_s)):
+        a = np.ascontiguousarray(np.asarray(v, dtype=float))
+        h.update(f"\0{name} {a.shape}\0".encode() + a.tobytes())
+    return "s" + h.hexdigest()
 
 
 def shared_structures(tracker: Tracker, lon: kernels.Longitudinal, e0: np.ndarray,
@@ -439,7 +446,7 @@ def shared_structures(tracker: Tracker, lon: kernels.Longitudinal, e0: np.ndarra
     process (the same bits as a build; about 22 MB on full A)."""
     from . import model_cache
 
-    key = model_cache.response_key(tracker, lon, e0)
+    key = structure_key(tracker, lon, e0)
     got = _SHARED_STRUCTURES.get(key)
     if got is None:
         built = {}
@@ -454,7 +461,7 @@ def shared_structures(tracker: Tracker, lon: kernels.Longitudinal, e0: np.ndarra
             return dict(sr.arrays(), error_scales=np.array(h, dtype=float))
 
         lat = tracker.lattice
-        arrays = model_cache.disk_arrays(structure_key(tracker, lon, e0), _ARRAY_NAMES, build,
+        arrays = model_cache.disk_arrays(key, _ARRAY_NAMES, build,
                                          meta=dict(kind="structure responses", machine=tracker.cfg.name,
                                                    n_quads=lat.n_quads, n_bpms=lat.n_bpms))
         sr = built.get("sr") or StructureResponse(tracker, lon, e0, aligned, tracked=arrays)
