@@ -267,3 +267,25 @@ def test_cli_default_strategies_are_the_study_defaults():
     assert Strategy.parse("DFS-golden:10").gain == 0.1 and Strategy.parse("DFS-online:10").gain == 0.5
     assert Strategy.parse("DFS-golden:10").correction_settings().method == "DFS"
     assert Strategy.parse("DW-golden:10", gain=0.3).gain == 0.3
+
+
+def test_the_observer_samples_the_beam_as_set_of_pulses_read_at_once_and_of_deferred_ones():
+    """The run's observer takes a sample pulse's 'as set' truth at the pulse's moment, whether the
+    pulse is read at once (Machine.pulse: its watcher runs inside the pulse) or deferred (an
+    acquisition block of the in-process interface: read at the block's end)."""
+    from clic_vacc.correction.strategies import StrategyRun
+    from clic_vacc.studies.operation import _observe, _Observer
+
+    m = Machine(load_machine_config("A", final_energy=20e9), seed=1)
+    iface = InProcessMachine(m)
+    obs = _Observer(m, StrategyRun(Strategy.parse("none")), 12, 2)
+    _observe(m, obs)
+    want = m.final_truth_emittance()[1]  # a static machine, kicks unchanged: the same at every pulse
+    for _ in range(3):
+        m.pulse()  # read at once: samples at pulses 2
+    iface.acquire(5)  # deferred: 4, 6, 8
+    for _ in range(4):
+        m.pulse()  # 10, 12
+    assert obs.samples["t_s"] == [i / 50.0 for i in (2, 4, 6, 8, 10, 12)]
+    assert obs.samples["eps_set"] == [want] * 6
+    assert obs.delivered == 12 and not obs._eps_set

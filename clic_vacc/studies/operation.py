@@ -277,14 +277,17 @@ class _Observer:
 
     def made(self, p) -> None:
         """At the moment of pulse p (its readings may come later, Machine.pulse(defer=True)):
-        at a sample pulse, the beam as set without jitter, from the machine as it is now."""
+        at a sample pulse, the beam as set without jitter, from the machine as it is now. A pulse
+        read already (not deferred: the watcher ran inside Machine.pulse) took its sample then."""
         i = p.pulse_id
-        if i <= self.n_total and (i % self.every == 0 or i == self.n_total):
-            eps_set = None
-            if is_nominal(self.m.condition, self.nominal) and not self.run.dedicated:
-                e = self.m.final_truth_emittance()[1]
-                eps_set = float(e) if math.isfinite(e) else None
-            self._eps_set[i] = eps_set
+        if p.truth is None and i <= self.n_total and (i % self.every == 0 or i == self.n_total):
+            self._eps_set[i] = self._eps_set_now()
+
+    def _eps_set_now(self):
+        if is_nominal(self.m.condition, self.nominal) and not self.run.dedicated:
+            e = self.m.final_truth_emittance()[1]
+            return float(e) if math.isfinite(e) else None
+        return None
 
     def __call__(self, p) -> None:
         i = p.pulse_id
@@ -311,7 +314,8 @@ class _Observer:
             self._flush(i)
 
     def _flush(self, i: int) -> None:
-        eps_set = self._eps_set.pop(i, None)
+        # a deferred pulse's, taken at its moment (made); a pulse read at its own moment's, now
+        eps_set = self._eps_set.pop(i) if i in self._eps_set else self._eps_set_now()
         row = dict(t_s=i / PULSE_RATE, eps_mean=float(np.mean(self._eps)) if self._eps else None,
                    eps_last=self._last, eps_set=eps_set,
                    orbit_rms_y=float(np.mean(self._orbit)) if self._orbit else None,
@@ -319,6 +323,19 @@ class _Observer:
         for k in SAMPLE_FIELDS:
             self.samples[k].append(row[k])
         self._reset()
+
+
+def _observe(m: Machine, obs: _Observer) -> None:
+    """Install obs on m: at the moment of every pulse, whoever asks for it (the samples' 'as set'
+    truth), and on every pulse's readings and truth (made later for a deferred block)."""
+    inner = m.pulse
+
+    def pulse(**kw):
+        p = inner(**kw)
+        obs.made(p)
+        return p
+    m.pulse = pulse
+    m.watchers.append(obs)
 
 
 def _record(task: OperationTask) -> dict:
@@ -354,14 +371,7 @@ def run_operation_task(task: OperationTask | dict, cache_dir: str | None = None)
     n = int(round(task.duration_s * PULSE_RATE))
     run = StrategyRun(strategy)
     obs = _Observer(m, run, n, max(1, int(round(task.sample_s * PULSE_RATE))))
-    inner = m.pulse
-
-    def pulse(**kw):  # the moment of every pulse, whoever asks for it: the samples' 'as set' truth
-        p = inner(**kw)
-        obs.made(p)
-        return p
-    m.pulse = pulse
-    m.watchers.append(obs)  # every pulse's readings and truth (made later for a deferred block)
+    _observe(m, obs)
     error = None
     try:
         run_strategy(iface, strategy, n, responses=st["responses"], dw=task.dw_settings(), run=run,
