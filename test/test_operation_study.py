@@ -288,4 +288,51 @@ def test_the_observer_samples_the_beam_as_set_of_pulses_read_at_once_and_of_defe
         m.pulse()  # 10, 12
     assert obs.samples["t_s"] == [i / 50.0 for i in (2, 4, 6, 8, 10, 12)]
     assert obs.samples["eps_set"] == [want] * 6
-    assert obs.delivered == 12 and not obs._eps_set
+    assert obs.delivered == 12 and not obs._made
+
+
+def test_the_observer_classifies_a_deferred_pulse_by_the_run_at_its_moment():
+    """Pulses made in a dedicated procedure count as its pulses even if read after it ended
+    (a block cut short by an error is read later), as when each is watched as it is made."""
+    from clic_vacc.correction.strategies import StrategyRun
+    from clic_vacc.studies.operation import _observe, _Observer
+
+    m = Machine(load_machine_config("A", final_energy=20e9), seed=1)
+    run = StrategyRun(Strategy.parse("none"))
+    obs = _Observer(m, run, 10, 5)
+    _observe(m, obs)
+    run.dedicated = True
+    for _ in range(3):
+        m.pulse(defer=True)
+    run.dedicated = False
+    for _ in range(2):
+        m.pulse(defer=True)
+    m.flush()
+    assert (obs.tests, obs.delivered) == (3, 2)
+    assert obs.samples["eps_set"] == [m.final_truth_emittance()[1]]  # pulse 5: made outside the procedure
+
+
+def test_an_operation_run_cut_short_inside_a_block_counts_the_pulses_it_made(monkeypatch):
+    """A run whose machine fails in the middle of an acquisition block (deferred pulses) reports
+    the pulses made before the error, as a run whose pulses were read one by one did."""
+    from clic_vacc.control.machine_control import MachineControl
+    from clic_vacc.studies import operation
+
+    def no_static_phase(task, cache_dir):
+        m = Machine(load_machine_config(task.machine, **task.overrides()), seed=1)
+        n = m.n_correctors
+        return dict(kicks_x=np.zeros(n), kicks_y=np.zeros(n), golden_x=None, golden_y=None, responses={},
+                    emittance_y=None, emittance_x=None, dw_pulses=0, response_pulses=0, golden_pulses=0)
+    monkeypatch.setattr(operation, "static_phase", no_static_phase)
+    real = MachineControl.pulse
+
+    def failing(self, *a, **kw):
+        if self.machine._pulse_id == 37:
+            raise RuntimeError("the machine failed")
+        return real(self, *a, **kw)
+    monkeypatch.setattr(MachineControl, "pulse", failing)
+    task = OperationTask("A", 1, "none", 2.0, machine_overrides=dict(final_energy=20e9), sample_s=0.2)
+    r = operation.run_operation_task(task)
+    assert r["error"] == "RuntimeError: the machine failed"
+    assert r["pulses"] == 37 and r["delivered"] + r["lost_pulses"] == 37
+    assert len(r["samples"]["t_s"]) == 3  # pulses 10, 20, 30

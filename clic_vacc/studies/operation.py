@@ -265,7 +265,7 @@ class _Observer:
         self.nominal = machine.cfg.bunch_population
         self.samples = {k: [] for k in SAMPLE_FIELDS}
         self.first = None
-        self._eps_set = {}  # sample pulse -> its 'as set' truth, taken at the pulse's moment (made)
+        self._made = {}  # deferred pulse -> (dedicated, its 'as set' truth at a sample) at its moment (made)
         self._reset()
         self.sum_eps = 0.0
         self.delivered = 0
@@ -275,13 +275,17 @@ class _Observer:
     def _reset(self):
         self._eps, self._orbit, self._last, self._tests, self._lost = [], [], None, 0, 0
 
+    def _sample(self, i: int) -> bool:
+        return i % self.every == 0 or i == self.n_total
+
     def made(self, p) -> None:
         """At the moment of pulse p (its readings may come later, Machine.pulse(defer=True)):
-        at a sample pulse, the beam as set without jitter, from the machine as it is now. A pulse
-        read already (not deferred: the watcher ran inside Machine.pulse) took its sample then."""
+        whether the run is in a dedicated procedure, and at a sample pulse the beam as set without
+        jitter, from the machine as it is now. A pulse read already (not deferred: the watcher
+        ran inside Machine.pulse, at the pulse's moment) was taken then."""
         i = p.pulse_id
-        if p.truth is None and i <= self.n_total and (i % self.every == 0 or i == self.n_total):
-            self._eps_set[i] = self._eps_set_now()
+        if p.truth is None and i <= self.n_total:
+            self._made[i] = (self.run.dedicated, self._eps_set_now() if self._sample(i) else None)
 
     def _eps_set_now(self):
         if is_nominal(self.m.condition, self.nominal) and not self.run.dedicated:
@@ -293,7 +297,9 @@ class _Observer:
         i = p.pulse_id
         if i > self.n_total:
             return
-        if self.run.dedicated or not is_nominal(p.condition, self.nominal):
+        deferred = self._made.pop(i, None)
+        dedicated = self.run.dedicated if deferred is None else deferred[0]
+        if dedicated or not is_nominal(p.condition, self.nominal):
             self._tests += 1
             self.tests += 1
         else:
@@ -310,12 +316,10 @@ class _Observer:
             else:
                 self._lost += 1
                 self.lost += 1
-        if i % self.every == 0 or i == self.n_total:
-            self._flush(i)
+        if self._sample(i):
+            self._flush(i, self._eps_set_now() if deferred is None else deferred[1])
 
-    def _flush(self, i: int) -> None:
-        # a deferred pulse's, taken at its moment (made); a pulse read at its own moment's, now
-        eps_set = self._eps_set.pop(i) if i in self._eps_set else self._eps_set_now()
+    def _flush(self, i: int, eps_set) -> None:
         row = dict(t_s=i / PULSE_RATE, eps_mean=float(np.mean(self._eps)) if self._eps else None,
                    eps_last=self._last, eps_set=eps_set,
                    orbit_rms_y=float(np.mean(self._orbit)) if self._orbit else None,
@@ -378,6 +382,10 @@ def run_operation_task(task: OperationTask | dict, cache_dir: str | None = None)
                      golden=(st["golden_x"], st["golden_y"]))
     except Exception as exc:  # noqa: BLE001 - a diverging run is a result with its error
         error = f"{type(exc).__name__}: {exc}"
+    try:
+        m.flush()  # a block cut short by the error: the pulses it made are counted too
+    except Exception as exc:  # noqa: BLE001
+        error = error or f"{type(exc).__name__}: {exc}"
     total = obs.delivered + obs.tests + obs.lost
     means = [v for v in obs.samples["eps_mean"] if v is not None]
     sets = [v for v in obs.samples["eps_set"] if v is not None]
