@@ -374,3 +374,23 @@ def test_a_deferred_block_interrupted_in_its_flush_loses_no_pulse_and_makes_none
         if a is not None:
             assert _pulses_match(a, b), i
     assert block.flush() is None and not block._deferred
+
+
+def test_a_deferred_pulse_keeps_of_its_offsets_only_the_bpm_ones():
+    """A block of deferred pulses holds each pulse's BPM offsets for its readings and truth, not
+    its quadrupole and structure offsets (full A: 2 x 6850 structures beside 2 x 1712 BPMs a pulse,
+    a few hundred MB for a 2000-pulse block), and still has the bits of pulses made one by one."""
+    from clic_vacc.engine.pulse import PendingLinear
+
+    cfg = load_machine_config("A", final_energy=20e9, ground_motion_atl=1e-16)
+    one, block = Machine(cfg, seed=2), Machine(cfg, seed=2)
+    made_one = [one.pulse() for _ in range(5)]
+    made_block = [block.pulse(defer=True) for _ in range(5)]
+    pending = [r for _, r, _ in block._deferred if isinstance(r, PendingLinear)]
+    assert len(pending) == 5
+    nb, ns = block.n_bpms, block.lattice.n_structures
+    assert ns != nb
+    for it in pending:  # the offsets of the pulse's moment: the BPMs' only
+        assert [a.size for a in it.mis] == [nb, nb]
+    block.flush()
+    assert all(_pulses_match(a, b) for a, b in zip(made_one, made_block))

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -279,12 +280,21 @@ def moving_pulse(tracker: Tracker, cache: ConditionCache, static: Misalignment, 
     return result, final, mis
 
 
+class _BpmOffsets(NamedTuple):
+    """The BPM offsets [m] of a Misalignment (what a PendingLinear reads of it)."""
+
+    bpm_dx: np.ndarray
+    bpm_dy: np.ndarray
+
+
 class PendingLinear:
     """A moving machine's linear pulse whose matrix products are still to do (`resolve_pending`).
 
     It keeps what the pulse's own moment fixed: the moving base's arrays, reference offsets
     and structure correction as they were (a later rebase or refresh replaces them, never
-    changes them in place), the total kicks and the offsets of the pulse."""
+    changes them in place), the total kicks and the BPM offsets of the pulse (`mis`: only its
+    bpm_dx, bpm_dy are read; the quadrupole and structure offsets, 5x more on full A, are not kept
+    for the block)."""
 
     __slots__ = ("tracker", "c", "lm", "base", "final_base", "reference", "struct_corr", "kicks", "mis", "n_read",
                  "final", "beam", "inc", "spread")
@@ -294,7 +304,8 @@ class PendingLinear:
         self.base = (mb.base_x, mb.base_y)
         self.final_base = (mb.final_base_x, mb.final_base_y)
         self.reference, self.struct_corr = mb.reference, mb._struct_corr
-        self.kicks, self.mis, self.n_read, self.final = (tkx, tky), mis, int(n_read), bool(final)
+        self.kicks, self.n_read, self.final = (tkx, tky), int(n_read), bool(final)
+        self.mis = _BpmOffsets(mis.bpm_dx, mis.bpm_dy)
         self.beam, self.inc, self.spread = beam, inc, spread
 
     def group(self):
