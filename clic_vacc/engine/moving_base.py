@@ -207,8 +207,10 @@ def resolve_corrections(corrections) -> None:
     """Make the products of the StructureCorrections not made yet, batched per response
     (kernels.affine_many / affine_final_many: each with the bits of its own product)."""
     groups: dict = {}
+    seen: set = set()  # a correction shared by several pulses of the block is made once
     for c in corrections:
-        if c is not None and c._arrays is None and all(c is not o for o in groups.get(id(c.sr), ())):
+        if c is not None and c._arrays is None and id(c) not in seen:
+            seen.add(id(c))
             groups.setdefault(id(c.sr), []).append(c)
     for members in groups.values():
         sr, b = members[0].sr, len(members)
