@@ -12,6 +12,24 @@ procedure; both sides start from these kicks. Then the DW feedback
 pattern cycles per step, ``--gain``; responses measured at its start on the
 moving machine) runs for ``--seconds`` of machine time [s] at 50 Hz.
 
+With ``--line-every N`` (N >= 2; default 0: the window steps alone, as
+before) the whole-line golden-orbit feedback runs beside the window steps,
+as the operation study's strategy DW-golden runs it
+(correction/strategies.py: N = LINE_PULSES = 10 there, ``--line-gain``
+default LINE_GAIN = 0.5, ``--gain`` default DW_GOLDEN_GAIN = 0.1 instead of
+0.3; each window step moves the golden orbit over its correctors' span
+only). The golden orbit: ``--golden-pulses`` (default the study's
+GOLDEN_PULSES = 100) nominal pulses averaged under the start kicks, where
+the ROS corrector takes them (dw_corrector.py: right after it connects,
+before its response measurement) and so on both sides: in-process after the
+start kicks (and the timing runs' later start, below), before run_feedback
+measures the responses. Unlike the study, the golden orbit is read on the
+moving machine, at the start of the feedback (the study reads it on the
+static machine before machine time 0). Parameters on the ROS side:
+``feedback_line_every``, ``feedback_line_gain``, ``feedback_golden_pulses``;
+in-process: FeedbackSettings(line_every, line_gain, golden). Everything
+else (window, figures, noise runs, verdict) is the same with or without it.
+
 ROS side: linac_sim (rate_hz 50, parameters ``profile`` and
 ``machine_overrides``) and ``dw_corrector --ros-args -p mode:=feedback`` as
 processes (resolved like ``ros2 run``, bench/dw_ros.py), on a private ROS
@@ -31,7 +49,8 @@ runs idle (nominal pulses under the start kicks) until the pulse at which
 the ROS machine applied the test pattern: both windows then cover the same
 pulse ids, the same moving machine and the same jitter. What differs is the
 timing: the ROS corrector computes while pulses pass, its requests apply at
-later pulses, it discards pulses under old kicks.
+later pulses, it discards pulses under old kicks; its start-up (golden orbit,
+responses) reads later pulses than the in-process one, which idles after it.
 
 The comparison, fixed before the run:
 
@@ -63,11 +82,13 @@ Printed: the static start, each run's figures, beam account (the machine's
 whole life: the start-up response pulses count as other tests) and the
 window's test fraction (1 / every on both sides by construction), the
 twin's difference to ROS (the same draws by pulse id: what differs is
-which pulses the corrector reads and when its kicks apply), the spread and the verdict. Last
+which pulses the corrector reads and when its kicks apply), the line steps
+of each side (with ``--line-every``), the spread and the verdict. Last
 line: ``online_ros_agreement: <z of the time-averaged gamma eps_y>``.
 
     python bench/online_ros.py [--machine A] [--seed 1] [--final-energy 20e9 | --machine-full] [--site noisy]
                                [--seconds 180] [--every 10] [--averages 2] [--gain 0.3] [--runs 4] [--end-s 10]
+                               [--line-every 0 | --line-every 10 [--line-gain 0.5] [--golden-pulses 100]]
 """
 from __future__ import annotations
 
@@ -177,10 +198,17 @@ def static_start(args):
 
 
 # ------------------------------------------------------------------ in-process
+def line_settings(args) -> dict:
+    """The whole-line orbit feedback's FeedbackSettings fields but the golden orbit ({} without it)."""
+    return dict(line_every=int(args.line_every), line_gain=float(args.line_gain)) if args.line_every > 0 else {}
+
+
 def in_process(args, kicks, pattern_pulse: int, noise_seed: int | None, startup_offset: int = 0) -> dict:
     """One in-process feedback run; the pattern is applied at pulse `pattern_pulse` (idle nominal pulses
     under the start kicks before it, if the start-up took fewer pulses). startup_offset: idle pulses
-    before the start-up's response measurement (so it reads other pulses, as the ROS corrector does)."""
+    before the start-up (so it reads other pulses, as the ROS corrector does). With args.line_every
+    the start-up first averages args.golden_pulses nominal pulses (the golden orbit), then measures
+    the responses, in the ROS corrector's order."""
     from clic_vacc.control.in_process import InProcessMachine
     from clic_vacc.correction.feedback import FeedbackSettings, run_feedback
     from clic_vacc.correction.settings import CorrectionSettings
@@ -214,14 +242,21 @@ def in_process(args, kicks, pattern_pulse: int, noise_seed: int | None, startup_
     for _ in range(int(startup_offset)):
         iface.control.pulse()
     n = int(round(args.seconds * PULSE_RATE_HZ))
+    line = line_settings(args)
+    golden_pulses = None
+    if line:  # as dw_corrector: the golden orbit first, under the start kicks, then run_feedback's responses
+        g = iface.acquire(int(args.golden_pulses))
+        line["golden"] = (np.asarray(g.x, float).copy(), np.asarray(g.y, float).copy())
+        golden_pulses = (min(g.pulse_ids), max(g.pulse_ids))  # the pulse ids it averaged
     step_kicks = []
     res = run_feedback(iface, CorrectionSettings(method="DW"),
-                       FeedbackSettings(every=args.every, averages=args.averages, gain=args.gain, max_pulses=n),
+                       FeedbackSettings(every=args.every, averages=args.averages, gain=args.gain, max_pulses=n,
+                                        **line),
                        progress=lambda e: step_kicks.append(np.concatenate([e["kicks_x"], e["kicks_y"]])))
     fig = window_figures(ids, nominal, eps, applied["on"], n, int(round(args.end_s * PULSE_RATE_HZ)))
     return dict(fig, pattern_pulse=applied["on"], steps=len(res.steps), response_pulses=res.response_pulses,
                 beam=res.beam, step_kicks=step_kicks, startup_offset=int(startup_offset), idle=applied["idle"],
-                wall_s=time.perf_counter() - t0)
+                line_steps=res.line_steps, golden_pulses=golden_pulses, wall_s=time.perf_counter() - t0)
 
 
 # ------------------------------------------------------------------ ROS
@@ -343,10 +378,12 @@ def _ros(args, kicks, workdir: Path, env: dict) -> dict:
         _, out["kicks_pulse"], _, _ = cv.decode_readback(got["readback"])
         n_acks = len(got["acks"])
         dw_log = open(workdir / "dw_corrector.log", "w")
-        dw = subprocess.Popen(command("dw_corrector", dict(mode="feedback", method="DW", feedback_every=args.every,
-                                                           feedback_averages=args.averages,
-                                                           feedback_gain=float(args.gain), timeout_s=30.0,
-                                                           linger_s=1.0)),
+        dw_params = dict(mode="feedback", method="DW", feedback_every=args.every, feedback_averages=args.averages,
+                         feedback_gain=float(args.gain), timeout_s=30.0, linger_s=1.0)
+        if args.line_every > 0:  # the whole-line golden-orbit feedback beside the window steps (DW-golden)
+            dw_params.update(feedback_line_every=int(args.line_every), feedback_line_gain=float(args.line_gain),
+                             feedback_golden_pulses=int(args.golden_pulses))
+        dw = subprocess.Popen(command("dw_corrector", dw_params),
                               env=env, cwd=workdir, stdout=dw_log, stderr=subprocess.STDOUT)
         t_dw = time.perf_counter()
 
@@ -402,9 +439,11 @@ def _e(v: float) -> str:
     return f"{v:.4e}"
 
 
-def main() -> int:
-    from clic_vacc.correction.settings import CorrectionSettings
-    from clic_vacc_nodes import conversions as cv
+def parse_args(argv=None):
+    """The bench's arguments (argv None: sys.argv), checked; --gain resolved (0.3, or DW_GOLDEN_GAIN with
+    --line-every), --final-energy None with --machine-full."""
+    from clic_vacc.correction.strategies import DW_GOLDEN_GAIN, LINE_GAIN
+    from clic_vacc.studies.operation import GOLDEN_PULSES
 
     ap = machine_arguments(__doc__)
     ap.add_argument("--final-energy", type=float, default=20e9, help="cut the linac at this energy [eV] (default 20e9)")
@@ -413,26 +452,53 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=180.0, help="machine time of the compared window [s]")
     ap.add_argument("--every", type=int, default=10, help="a test pulse every this many pulses")
     ap.add_argument("--averages", type=int, default=2, help="pattern cycles averaged per window step")
-    ap.add_argument("--gain", type=float, default=0.3, help="fraction of each window's solution applied")
+    ap.add_argument("--gain", type=float, default=None,
+                    help=f"fraction of each window's solution applied (default 0.3; {DW_GOLDEN_GAIN:g} with --line-every, "
+                         "DW-golden's)")
     ap.add_argument("--runs", type=int, default=4, help="in-process runs with distinct BPM-noise seeds (>= 2)")
     ap.add_argument("--end-s", type=float, default=10.0, help="the end figure averages the window's last this [s]")
     ap.add_argument("--pulse-on-request", type=int, choices=(0, 1), default=0,
                     help="linac_sim's pulse_on_request (default 0: the machine's 50 Hz grid, as a real linac)")
+    ap.add_argument("--line-every", type=int, default=0,
+                    help="0 (default): the window steps alone; N >= 2: the whole-line golden-orbit feedback every N "
+                         "pulses beside them (DW-golden: 10)")
+    ap.add_argument("--line-gain", type=float, default=LINE_GAIN,
+                    help=f"gain of the whole-line feedback (default {LINE_GAIN:g}, DW-golden's)")
+    ap.add_argument("--golden-pulses", type=int, default=GOLDEN_PULSES,
+                    help=f"nominal pulses averaged at start for the golden orbit (default {GOLDEN_PULSES}, the study's)")
     ap.add_argument("--out", default=str(REPO / "out" / "bench" / "online_ros"))
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     if args.machine_full:
         args.final_energy = None
     if args.runs < 2:
         ap.error("--runs must be >= 2 (the spread needs two runs)")
     if not 0 < args.end_s <= args.seconds:
         ap.error("--end-s must be in (0, --seconds]")
+    if args.line_every < 0 or args.line_every == 1:
+        ap.error("--line-every must be 0 (off) or >= 2 pulses (a test pulse pairs with nominal pulses of its kicks)")
+    if args.line_every > 0 and not 0 < args.line_gain <= 1:
+        ap.error("--line-gain must be in (0, 1]")
+    if args.line_every > 0 and args.golden_pulses < 1:
+        ap.error("--golden-pulses must be >= 1")
+    if args.gain is None:
+        args.gain = DW_GOLDEN_GAIN if args.line_every > 0 else 0.3
+    return args
+
+
+def main() -> int:
+    from clic_vacc.correction.settings import CorrectionSettings
+    from clic_vacc_nodes import conversions as cv
+
+    args = parse_args()
     os.makedirs(args.out, exist_ok=True)
     workdir = Path(tempfile.mkdtemp(prefix="run_", dir=args.out))
     profile, over = machine_overrides(args)
     n = int(round(args.seconds * PULSE_RATE_HZ))
     print(f"machine {args.machine} seed {args.seed}, profile {profile}, overrides {over or 'none'}; "
           f"DW feedback: a test pulse every {args.every}, {args.averages} cycles per step, gain {args.gain}; "
-          f"window {args.seconds:g} s = {n} pulses at {PULSE_RATE_HZ:g} Hz, end figure over the last {args.end_s:g} s")
+          + (f"whole-line golden-orbit feedback every {args.line_every} pulses, gain {args.line_gain}, golden orbit "
+             f"of {args.golden_pulses} nominal pulses at start; " if args.line_every > 0 else "")
+          + f"window {args.seconds:g} s = {n} pulses at {PULSE_RATE_HZ:g} Hz, end figure over the last {args.end_s:g} s")
     kx, ky, e_static, p_static, t_static = static_start(args)
     print(f"start: the static twin DW-corrected in-process, {p_static} pulses, {t_static:.1f} s: "
           f"gamma eps_y {_e(e_static)} m rad")
@@ -448,7 +514,8 @@ def main() -> int:
           f"{time.perf_counter() - t0:.1f} s in all; logs in {r['workdir']}")
     print(f"ROS dw_corrector: exit {r['dw_exit']} (status {s.get('status')}), {len(r['step_kicks'])} feedback steps, "
           f"{s.get('pulses_used')} pulses used, {s.get('pulses_elapsed')} elapsed, {s.get('pulses_discarded')} "
-          f"discarded, {s.get('pulses_missed')} missed")
+          f"discarded, {s.get('pulses_missed')} missed"
+          + (f", {s.get('line_steps')} whole-line steps" if args.line_every > 0 else ""))
     ms = r["machine_status"]
     print(f"ROS beam account (linac_sim /diagnostics, its whole life): delivered {ms.get('pulses_delivered')}, "
           f"test pattern {ms.get('pulses_test_pattern')}, other tests {ms.get('pulses_other_test')}, test fraction "
@@ -471,6 +538,9 @@ def main() -> int:
               f"{b['pulses_test_pattern']}, other tests {b['pulses_other_test']}, test fraction {b['test_fraction']:.4f}; "
               f"window test fraction {f['test_fraction']:.4f}, {f['lost']} lost; gamma eps_y mean {_e(f['mean'])}, "
               f"end {_e(f['end'])} m rad")
+        if args.line_every > 0:
+            print(f"  its whole-line feedback: {f['line_steps']} steps; golden orbit from pulses "
+                  f"{f['golden_pulses'][0]}..{f['golden_pulses'][1]}")
         if f["pattern_pulse"] != r["pattern_pulse"]:
             print(f"  NOTE: its pattern came at pulse {f['pattern_pulse']}, not the ROS machine's "
                   f"{r['pattern_pulse']}: the windows cover different pulses")
