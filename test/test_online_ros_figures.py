@@ -59,3 +59,32 @@ def test_agreement_is_the_distance_in_sample_standard_deviations(bench):
         bench.agreement(1.0, [2.0, 2.0])
     with pytest.raises(ValueError, match=">= 2"):
         bench.agreement(1.0, [2.0])
+
+
+def test_arguments_default_to_the_window_steps_alone(bench):
+    a = bench.parse_args([])
+    assert (a.line_every, a.gain) == (0, 0.3)  # today's feedback, unchanged
+    assert bench.line_settings(a) == {}
+    assert a.final_energy == 20e9 and bench.parse_args(["--machine-full"]).final_energy is None
+
+
+def test_line_every_runs_dw_golden_line_feedback(bench):
+    from clic_vacc.correction.strategies import DW_GOLDEN_GAIN, LINE_GAIN
+    from clic_vacc.studies.operation import GOLDEN_PULSES
+
+    a = bench.parse_args(["--line-every", "10"])
+    assert (a.gain, a.line_gain, a.golden_pulses) == (DW_GOLDEN_GAIN, LINE_GAIN, GOLDEN_PULSES)
+    assert bench.line_settings(a) == dict(line_every=10, line_gain=LINE_GAIN)
+    a = bench.parse_args(["--line-every", "5", "--gain", "0.2", "--line-gain", "0.3", "--golden-pulses", "20"])
+    assert (a.gain, bench.line_settings(a), a.golden_pulses) == (0.2, dict(line_every=5, line_gain=0.3), 20)
+
+
+@pytest.mark.parametrize("argv, what", [(["--line-every", "1"], "--line-every"), (["--line-every", "-2"], "--line-every"),
+                                        (["--line-every", "10", "--line-gain", "0"], "--line-gain"),
+                                        (["--line-every", "10", "--golden-pulses", "0"], "--golden-pulses"),
+                                        (["--runs", "1"], "--runs")])
+def test_bad_arguments_are_refused(bench, argv, what, capsys):
+    with pytest.raises(SystemExit) as exc:
+        bench.parse_args(argv)
+    assert exc.value.code == 2
+    assert what in capsys.readouterr().err
