@@ -75,11 +75,7 @@ class InProcessMachine(MachineInterface):
             if st == want:  # else a test pulse of a pattern: not under the state set (RosMachine discards it too)
                 kept.append(p)
         self.machine.flush()
-        valid = np.ones(self.layout.n_bpms, dtype=bool)
-        for p in kept:
-            valid &= p.valid
-        return Acquisition.average([p.bpm_x for p in kept], [p.bpm_y for p in kept], valid, want,
-                                   [p.pulse_id for p in kept])
+        return self._average(kept, want)
 
     def pulses_used(self) -> int:
         return self._pulses
@@ -99,14 +95,15 @@ class InProcessMachine(MachineInterface):
             groups.setdefault(st, []).append(p)
         self._pulses += n_pulses
         self.machine.flush()
-        out = {}
-        for st, ps in groups.items():
-            valid = np.ones(self.layout.n_bpms, dtype=bool)
-            for p in ps:
-                valid &= p.valid
-            out[st] = Acquisition.average([p.bpm_x for p in ps], [p.bpm_y for p in ps], valid, st,
-                                          [p.pulse_id for p in ps])
-        return out
+        return {st: self._average(ps, st) for st, ps in groups.items()}
+
+    def _average(self, pulses, state: MachineState) -> Acquisition:
+        """The read pulses averaged (valid where every one is valid)."""
+        valid = np.ones(self.layout.n_bpms, dtype=bool)
+        for p in pulses:
+            valid &= p.valid
+        return Acquisition.average([p.bpm_x for p in pulses], [p.bpm_y for p in pulses], valid, state,
+                                   [p.pulse_id for p in pulses])
 
     def beam_account(self) -> dict:
         return self.machine.beam_account.as_dict()

@@ -483,38 +483,60 @@ def responses(tracker, lon: kernels.Longitudinal, e0: np.ndarray) -> Responses:
         return r
 
 
-def _from_disk_or_build(tracker, lon, e0, key: str) -> Responses:
+def _cache_directory() -> str | None:
+    """The disk cache directory, made if missing; None if disabled or it cannot be made (warned once)."""
     directory = cache_dir()
     if directory is not None:
         try:
             os.makedirs(directory, exist_ok=True)
         except OSError as exc:
             _warn_once(f"cannot create {directory}", exc)
-            directory = None
-    if directory is None:
-        r = build_responses(tracker, lon, e0, key)
-        with _lock:
-            stats["built"] += 1
-        return r
+            return None
+    return directory
+
+
+def _read_or_build(directory: str, key: str, read, build, write):
+    """The value of `key` in `directory`: read(path, first) if a valid file holds it (first: the
+    read before the lock), else, under the key's lock (another process may be building it: wait,
+    then read again), build() and write(path, value) for the next process (a failed write is
+    warned once); then the directory is held to its bound."""
     path = _path(directory, key)
-    r = _read(path, key)
-    if r is not None:
-        return r
-    with _file_lock(directory, key):  # another process may be building it: wait, then read
-        r = _read(path, key, count_rejected=False)  # a rejected file is counted once
-        if r is not None:
-            return r
-        r = build_responses(tracker, lon, e0, key)
-        with _lock:
-            stats["built"] += 1
+    got = read(path, True)
+    if got is not None:
+        return got
+    with _file_lock(directory, key):
+        got = read(path, False)
+        if got is not None:
+            return got
+        got = build()
         try:
-            write_file(path, r, _meta(tracker))
-            with _lock:
-                stats["written"] += 1
+            write(path, got)
         except OSError as exc:
             _warn_once(f"cannot write {path}", exc)
     _evict(directory, keep=key)
-    return r
+    return got
+
+
+def _count(name: str) -> None:
+    with _lock:
+        stats[name] += 1
+
+
+def _from_disk_or_build(tracker, lon, e0, key: str) -> Responses:
+    def build():
+        r = build_responses(tracker, lon, e0, key)
+        _count("built")
+        return r
+
+    def write(path, r):
+        write_file(path, r, _meta(tracker))
+        _count("written")
+
+    directory = _cache_directory()
+    if directory is None:
+        return build()
+    # a rejected file is counted once: at the read before the lock
+    return _read_or_build(directory, key, lambda path, first: _read(path, key, count_rejected=first), build, write)
 
 
 def disk_arrays(key: str, names, build, meta: dict | None = None) -> dict[str, np.ndarray]:
@@ -523,35 +545,23 @@ def disk_arrays(key: str, names, build, meta: dict | None = None) -> dict[str, n
     of `key` holds exactly `names`, else `build()` (a dict of float64 arrays; the
     same bits wherever it runs), written for the next process. Counted in `stats` as
     'arrays_read' / 'arrays_built'."""
-    directory = cache_dir()
-    if directory is not None:
-        try:
-            os.makedirs(directory, exist_ok=True)
-        except OSError as exc:
-            _warn_once(f"cannot create {directory}", exc)
-            directory = None
-    if directory is None:
-        with _lock:
-            stats["arrays_built"] += 1
-        return build()
-    path = _path(directory, key)
-    with _file_lock(directory, key):  # another process may be building it: wait, then read
+    def read(path, _first):
         got = read_arrays(path, key, names) if os.path.exists(path) else None
         if got is not None:
-            with _lock:
-                stats["arrays_read"] += 1
+            _count("arrays_read")
             with contextlib.suppress(OSError):
-                os.utime(path)
-            return got
+                os.utime(path)  # recently used: the last to be evicted
+        return got
+
+    def counted_build():
         got = build()
-        with _lock:
-            stats["arrays_built"] += 1
-        try:
-            write_arrays(path, key, got, meta)
-        except OSError as exc:
-            _warn_once(f"cannot write {path}", exc)
-    _evict(directory, keep=key)
-    return got
+        _count("arrays_built")
+        return got
+
+    directory = _cache_directory()
+    if directory is None:
+        return counted_build()
+    return _read_or_build(directory, key, read, counted_build, lambda path, got: write_arrays(path, key, got, meta))
 
 
 def _read(path: str, key: str, count_rejected: bool = True) -> Responses | None:
