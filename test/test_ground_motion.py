@@ -98,7 +98,9 @@ def test_motion_is_reproducible_from_a_seed_and_a_saved_state(short, tmp_path):
     path = str(tmp_path / "gm.json")
     gm.save(path)
     json.load(open(path, encoding="utf-8"))
-    resumed = run(GroundMotion.load(path, lat), 20)
+    loaded = GroundMotion.load(path, lat)
+    assert loaded.fills == gm.fills == 2  # the structure fill count (pulse.py's cache key) continues too
+    resumed = run(loaded, 20)
     straight = GroundMotion.for_lattice(p, lat, 7)
     run(straight, 10)
     straight.structure_offsets()

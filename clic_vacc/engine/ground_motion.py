@@ -212,7 +212,8 @@ class GroundMotion:
                            "vibration_rms": self.params.vibration_rms},
                 "rng": self._rng.bit_generator.state, "bridge_rng": self._bridge_rng.bit_generator.state,
                 "fast": self.fast.tolist(), "fast_at_fill": self._fast_at_fill.tolist(),
-                "structures": self.structures.tolist(), "vibration": self._vibration.tolist()}
+                "structures": self.structures.tolist(), "vibration": self._vibration.tolist(),
+                "fills": self.fills}
 
     @classmethod
     def from_state(cls, state: dict, quad_s, struct_s, bpm_s) -> "GroundMotion":
@@ -225,6 +226,7 @@ class GroundMotion:
                                  f"got {arr.shape}")
             setattr(gm, attr, arr)
         gm.time, gm._struct_time = float(state["time"]), float(state["struct_time"])
+        gm.fills = int(state.get("fills", 0))  # a consumer's cache key continues with the state (0 in older files)
         gm._rng.bit_generator.state = state["rng"]
         if "bridge_rng" not in state:
             raise ValueError("ground motion state: no 'bridge_rng' (saved before the structures had their own "
