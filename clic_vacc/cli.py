@@ -425,7 +425,8 @@ def build_parser() -> argparse.ArgumentParser:
                                             "DW-golden:50,DW-golden:200,DW-golden:1000,DFS-online:10,DFS-golden:10",
                     help="comma list (correction/strategies.py): none, one-to-one[:N pulses a step], golden-orbit[:N], "
                          "golden-line[:N] (whole line), periodic-DW:T [s], DW-feedback:k, DW-golden:k (beside "
-                         "golden-line), DFS-online:k, DFS-golden:k (beside golden-line) (a test pulse every k pulses)")
+                         "golden-line), DW-guarded:k (DW-golden, window steps toward the moved golden orbit), "
+                         "DFS-online:k, DFS-golden:k (beside golden-line) (a test pulse every k pulses)")
     sp.add_argument("--duration", type=float, default=3600.0, help="machine time of each run [s]")
     sp.add_argument("--sample", type=float, default=30.0, help="machine time per recorded sample [s]")
     sp.add_argument("--profile", default="operational:noisy", help="parameter profile ('' = none), before --set")

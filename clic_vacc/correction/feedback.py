@@ -43,6 +43,8 @@ from .settings import NOMINAL, BeamCondition, CorrectionSettings
 from .solver import NoValidReadings, solve_window, windows_for
 
 RESPONSES = ("measured", "model")
+# what a window step's trajectory term steers toward beside the line feedback (FeedbackSettings.window_reference)
+WINDOW_REFERENCES = ("zero", "target")
 
 
 @dataclass
@@ -60,7 +62,13 @@ class FeedbackSettings:
     or zero) with one full-line solve, gain `line_gain`; each window step of a difference
     method then moves the golden orbit by its own predicted change, only at the BPMs of
     its correctors' span, so the line feedback closes the step's orbit change downstream
-    of the window instead of letting it run along the rest of the linac."""
+    of the window instead of letting it run along the rest of the linac;
+    window_reference (beside the line feedback only): what each window step's trajectory term
+    steers toward, 'zero' (the default, the procedure's: the BPM centres) or 'target' (the line
+    feedback's golden orbit as the earlier window steps moved it: the trajectory term then only
+    damps orbit moves, a step carries the difference terms' demand and does not pull the held
+    orbit toward the BPM centres; docs/operation.md,
+    "The DW-golden runaway")."""
 
     every: int = 10
     averages: int = 4
@@ -70,6 +78,7 @@ class FeedbackSettings:
     golden: object = None
     line_every: int | None = None
     line_gain: float = 0.5
+    window_reference: str = "zero"
 
     def __post_init__(self):
         if int(self.every) < 2:
@@ -88,6 +97,10 @@ class FeedbackSettings:
             raise ValueError("feedback: line_every must be a whole number of pulses >= 1")
         if not 0.0 < float(self.line_gain) <= 1.0:
             raise ValueError("feedback: line_gain must be in (0, 1]")
+        if self.window_reference not in WINDOW_REFERENCES:
+            raise ValueError(f"feedback: window_reference must be one of {WINDOW_REFERENCES}, got {self.window_reference!r}")
+        if self.window_reference != "zero" and self.line_every is None:
+            raise ValueError("feedback: window_reference 'target' needs the line feedback (line_every) and its golden orbit")
 
 
 @dataclass
@@ -319,9 +332,10 @@ def _line_loop(iface, settings, fb, terms, resp, result, stopped, done, progress
     The test pulses are paired with the nominal pulses of the same kicks (same corrector
     revision), and their differences summed until every test beam has `averages` pulses; then
     one window step (the same solve as without the line feedback, trajectory term toward
-    zero as the procedure's), and the golden orbit moves by the step's predicted orbit change
-    R0 dk at the BPMs between the window's first corrector and the corrector after its last.
-    Downstream the golden orbit stays, so the line feedback closes the step there."""
+    zero as the procedure's, or toward the moved golden orbit with window_reference 'target'),
+    and the golden orbit moves by the step's predicted orbit change R0 dk at the BPMs between
+    the window's first corrector and the corrector after its last. Downstream the golden orbit
+    stays, so the line feedback closes the step there."""
     lay = iface.layout
     limit = lay.corrector_limit
     wins = windows_for(lay, settings)
@@ -375,7 +389,8 @@ def _line_loop(iface, settings, fb, terms, resp, result, stopped, done, progress
             before = (kx.copy(), ky.copy())
             nominal_avg = (nom_sum[0] / nom_n, nom_sum[1] / nom_n)
             diffs = {c: (sums[c][0] / counts[c], sums[c][1] / counts[c]) for c in tests}
-            skipped = _window_step(settings, lay, resp, terms, wins[w], nominal_avg, diffs, kicks, fb.gain, None)
+            reference = None if fb.window_reference == "zero" else target  # the line feedback's golden orbit as now
+            skipped = _window_step(settings, lay, resp, terms, wins[w], nominal_avg, diffs, kicks, fb.gain, reference)
             after = cs[corr[-1] + 1] if corr[-1] + 1 < cs.size else np.inf
             inside = (bs > cs[corr[0]]) & (bs < after)
             for p in (0, 1):
@@ -395,4 +410,5 @@ def _line_loop(iface, settings, fb, terms, resp, result, stopped, done, progress
     return True
 
 
-__all__ = ["FeedbackResult", "FeedbackSettings", "RESPONSES", "line_inverse", "measure_responses", "pattern_of", "run_feedback"]
+__all__ = ["FeedbackResult", "FeedbackSettings", "RESPONSES", "WINDOW_REFERENCES", "line_inverse", "measure_responses",
+           "pattern_of", "run_feedback"]

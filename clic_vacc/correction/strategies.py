@@ -36,6 +36,17 @@ reads their names):
   window step's kick change runs as an oscillation along the whole rest of the
   linac until the sweep reaches it (DW-feedback on the static full A: 5.3e-8
   to about 8e-7 in the first 10 s, docs/operation.md).
+* ``DW-guarded:k``: DW-golden:k with each window step's trajectory term
+  steered toward the line feedback's golden orbit as the earlier steps moved
+  it, instead of toward zero (FeedbackSettings.window_reference 'target').
+  Why (measured on full A seed 3, the machine DW-golden ran away on;
+  docs/operation.md, "The DW-golden runaway"): toward zero, the trajectory
+  part of every step pulls the held orbit toward the BPM centres, against the
+  difference terms, and is never satisfied; each window's measured
+  difference objective then grows between its visits by more than its steps
+  remove and the emittance climbs. Toward the moved golden orbit a step is
+  the difference terms' alone (the trajectory term only keeps it from moving
+  the orbit for nothing), and the objective falls.
 * ``periodic-DW:T``: every T s of machine time a full dedicated DW procedure
   (correction.loop.run_correction, its responses measured anew), nominal
   pulses in between. Every pulse of the procedure is dedicated beam time,
@@ -70,15 +81,17 @@ from .feedback import FeedbackSettings, run_feedback
 from .loop import run_correction
 from .settings import NOMINAL, CorrectionSettings
 
-KINDS = ("none", "one-to-one", "golden-orbit", "golden-line", "periodic-DW", "DW-feedback", "DW-golden", "DFS-online",
-         "DFS-golden")
+KINDS = ("none", "one-to-one", "golden-orbit", "golden-line", "periodic-DW", "DW-feedback", "DW-golden", "DW-guarded",
+         "DFS-online", "DFS-golden")
 DFS_ONLINE_DELTA = 1e-3  # per-mille energy change of the test beam (Pfingstner et al. 2017)
 ONE_TO_ONE_PULSES = 50  # nominal pulses averaged per one-to-one step (1 s at 50 Hz)
 ORBIT = ("one-to-one", "golden-orbit")  # the windowed orbit feedbacks (nominal pulses only)
 LINE_PULSES = 10  # pulses per step of the whole-line golden-orbit feedback (0.2 s at 50 Hz)
 LINE_GAIN = 0.5  # its gain beside DW (golden-line: the strategy's gain), the orbit feedbacks' gain
-PATTERNED = ("DW-feedback", "DW-golden", "DFS-online", "DFS-golden")  # a test pulse every k
-LINED = ("DW-golden", "DFS-golden")  # window steps beside the whole-line golden-orbit feedback
+PATTERNED = ("DW-feedback", "DW-golden", "DW-guarded", "DFS-online", "DFS-golden")  # a test pulse every k
+LINED = ("DW-golden", "DW-guarded", "DFS-golden")  # window steps beside the whole-line golden-orbit feedback
+# the window steps' trajectory term toward the line feedback's (moved) golden orbit, not toward zero
+TOWARD_TARGET = ("DW-guarded",)
 DEFAULT_PULSES = {"one-to-one": ONE_TO_ONE_PULSES, "golden-orbit": ONE_TO_ONE_PULSES,
                   "golden-line": LINE_PULSES}  # the orbit feedbacks: pulses per step, N of kind[:N]
 # DW-golden's window-step gain: at 0.5 its first steps took the static full A from 5.8e-8 to 2.2e-7 within
@@ -88,7 +101,8 @@ DW_GOLDEN_GAIN = 0.1
 CHUNK = 500  # nominal pulses per acquisition between corrections (memory only)
 # the name of each kind's parameter (error messages)
 _PARAM = {"one-to-one": "pulses", "golden-orbit": "pulses", "golden-line": "pulses", "periodic-DW": "period_s",
-          "DW-feedback": "every", "DW-golden": "every", "DFS-online": "every", "DFS-golden": "every"}
+          "DW-feedback": "every", "DW-golden": "every", "DW-guarded": "every", "DFS-online": "every",
+          "DFS-golden": "every"}
 
 
 class StrategyError(ValueError):
@@ -98,10 +112,10 @@ class StrategyError(ValueError):
 @dataclass(frozen=True)
 class Strategy:
     """One strategy: kind (KINDS) and its parameter; gain [1] (default 0.5; the window steps of
-    DW-golden and DFS-golden 0.1, their line feedback always 0.5) and averages (pattern cycles
-    per step) of the feedbacks.
+    DW-golden, DW-guarded and DFS-golden 0.1, their line feedback always 0.5) and averages (pattern
+    cycles per step) of the feedbacks.
 
-    every: a test pulse every `every` pulses (DW-feedback, DW-golden, DFS-online, DFS-golden; >= 2);
+    every: a test pulse every `every` pulses (DW-feedback, DW-golden, DW-guarded, DFS-online, DFS-golden; >= 2);
     period_s: machine time between the starts of two procedures [s] (periodic-DW; > 0);
     pulses: nominal pulses per one-to-one step (>= 2)."""
 
@@ -109,7 +123,7 @@ class Strategy:
     every: int | None = None
     period_s: float | None = None
     pulses: int | None = None
-    gain: float | None = None  # None: DW_GOLDEN_GAIN for DW-golden and DFS-golden, else 0.5
+    gain: float | None = None  # None: DW_GOLDEN_GAIN for DW-golden, DW-guarded and DFS-golden, else 0.5
     averages: int = 2
 
     def __post_init__(self):
@@ -117,7 +131,8 @@ class Strategy:
             object.__setattr__(self, "gain", DW_GOLDEN_GAIN if self.kind in LINED else 0.5)
         if self.kind not in KINDS:
             raise StrategyError(f"unknown strategy {self.kind!r}; known: {', '.join(KINDS)} "
-                                "(periodic-DW:T [s], DW-feedback:k, DW-golden:k, DFS-online:k, DFS-golden:k, one-to-one[:N], "
+                                "(periodic-DW:T [s], DW-feedback:k, DW-golden:k, DW-guarded:k, DFS-online:k, DFS-golden:k, "
+                                "one-to-one[:N], "
                                 "golden-orbit[:N], golden-line[:N])")
         if self.kind in PATTERNED:
             if self.every is None or isinstance(self.every, bool) or int(self.every) != self.every or self.every < 2:
@@ -136,7 +151,7 @@ class Strategy:
     @classmethod
     def parse(cls, text: str, **options) -> "Strategy":
         """'none', 'one-to-one[:N]', 'golden-orbit[:N]', 'golden-line[:N]', 'periodic-DW:T',
-        'DW-feedback:k', 'DW-golden:k', 'DFS-online:k', 'DFS-golden:k';
+        'DW-feedback:k', 'DW-golden:k', 'DW-guarded:k', 'DFS-online:k', 'DFS-golden:k';
         options: gain, averages (StrategyError on anything else)."""
         unknown = set(options) - {"gain", "averages"}
         if unknown:
@@ -184,7 +199,7 @@ class Strategy:
         """The correction settings the strategy runs (None for 'none'): DW (periodic-DW,
         DW-feedback; `dw`, default the seed's set-up), one-to-one, or DFS at a per-mille offset."""
         dw = dw if dw is not None else CorrectionSettings(method="DW")
-        if self.kind in ("periodic-DW", "DW-feedback", "DW-golden"):
+        if self.kind in ("periodic-DW", "DW-feedback", "DW-golden", "DW-guarded"):
             return dw
         if self.kind in DEFAULT_PULSES:
             return dataclasses.replace(dw, method="one-to-one", schedule=[])
@@ -286,6 +301,8 @@ def run_strategy(iface: MachineInterface, strategy: Strategy, duration_pulses: i
             fb = FeedbackSettings(line_every=int(strategy.pulses), line_gain=strategy.gain, golden=golden, **given)
         else:  # the patterned feedbacks; DW-golden and DFS-golden with the line feedback beside them
             line = dict(line_every=LINE_PULSES, line_gain=LINE_GAIN, golden=golden) if kind in LINED else {}
+            if kind in TOWARD_TARGET:
+                line["window_reference"] = "target"
             fb = FeedbackSettings(every=int(strategy.every), averages=int(strategy.averages), gain=strategy.gain,
                                   **line, **given)
 
@@ -301,4 +318,5 @@ def run_strategy(iface: MachineInterface, strategy: Strategy, duration_pulses: i
 
 
 __all__ = ["CHUNK", "DEFAULT_PULSES", "DFS_ONLINE_DELTA", "DW_GOLDEN_GAIN", "KINDS", "LINED", "LINE_GAIN", "LINE_PULSES",
-           "ONE_TO_ONE_PULSES", "ORBIT", "PATTERNED", "Strategy", "StrategyError", "StrategyRun", "run_strategy"]
+           "ONE_TO_ONE_PULSES", "ORBIT", "PATTERNED", "Strategy", "StrategyError", "StrategyRun", "TOWARD_TARGET",
+           "run_strategy"]
