@@ -46,7 +46,9 @@ reads their names):
   difference objective then grows between its visits by more than its steps
   remove and the emittance climbs. Toward the moved golden orbit a step is
   the difference terms' alone (the trajectory term only keeps it from moving
-  the orbit for nothing), and the objective falls.
+  the orbit for nothing), and the objective falls. It does not stop every
+  climb: on that machine a slower one, not diagnosed, sets in after about
+  20 minutes. Developed on that one machine.
 * ``periodic-DW:T``: every T s of machine time a full dedicated DW procedure
   (correction.loop.run_correction, its responses measured anew), nominal
   pulses in between. Every pulse of the procedure is dedicated beam time,
