@@ -101,6 +101,10 @@ NODE_PARAMS: dict[str, tuple[Any, str, tuple | None]] = {
     "feedback_line_gain": (0.5, "feedback: gain of the whole-line orbit feedback", (0.001, 1.0)),
     "feedback_golden_pulses": (100, "feedback: nominal pulses averaged at start for the golden orbit (with "
                                "feedback_line_every)", (1, 100000)),
+    "feedback_window_reference": ("zero", "feedback (with feedback_line_every): what each window step's trajectory "
+                                  "term steers toward, 'zero' (the BPM centres, as the procedure: DW-golden) or "
+                                  "'target' (the golden orbit as the earlier window steps moved it: DW-guarded; "
+                                  "docs/operation.md, \"The DW-golden runaway\")", None),
 }
 MODES = ("procedure", "feedback")
 
@@ -140,6 +144,7 @@ def settings_from_node(node: Node):
 
     rclpy refuses values outside the declared ranges (ParameterException,
     with the reason); CorrectionSettings' own checks raise BadParameters."""
+    from clic_vacc.correction.feedback import WINDOW_REFERENCES
     from clic_vacc.correction.settings import CorrectionSettings
 
     values = {}
@@ -162,9 +167,35 @@ def settings_from_node(node: Node):
             # refused here, before the node touches the machine (run_feedback refuses it too, later)
             raise ValueError(f"feedback_line_every must be 0 or >= 2 pulses beside the test beams of "
                              f"{settings.method!r} (a test pulse pairs with nominal pulses of its own kicks)")
+        reference = opts["feedback_window_reference"]
+        if reference not in WINDOW_REFERENCES:
+            raise ValueError(f"feedback_window_reference must be one of {', '.join(WINDOW_REFERENCES)}, got {reference!r}")
+        if reference != "zero" and not (opts["mode"] == "feedback" and opts["feedback_line_every"] > 0):
+            # refused before the machine, as FeedbackSettings would refuse it only after the start-up
+            raise ValueError(f"feedback_window_reference {reference!r} steers toward the line feedback's golden "
+                             f"orbit: it needs mode feedback with feedback_line_every > 0 (got mode "
+                             f"{opts['mode']!r}, feedback_line_every {opts['feedback_line_every']})")
         return settings, opts
     except (ValueError, TypeError, yaml.YAMLError) as exc:
         raise BadParameters(f"bad parameters: {exc}") from None
+
+
+# the log's words for FeedbackSettings.window_reference
+WINDOW_TOWARD = {"zero": "zero (the BPM centres; DW: DW-golden)",
+                 "target": "the golden orbit as the earlier steps moved it (DW: DW-guarded)"}
+
+
+def feedback_settings(opts: dict, settings, golden=None):
+    """The FeedbackSettings of the node's feedback_* options (settings: the CorrectionSettings);
+    golden: the (x, y) orbit found at start [m], given with feedback_line_every > 0."""
+    from clic_vacc.correction.feedback import FeedbackSettings
+
+    line = dict(line_every=None)
+    if opts["feedback_line_every"] > 0:
+        line = dict(line_every=opts["feedback_line_every"], line_gain=opts["feedback_line_gain"], golden=golden)
+    return FeedbackSettings(every=opts["feedback_every"], averages=opts["feedback_averages"],
+                            gain=opts["feedback_gain"], responses_from=settings.response,
+                            window_reference=opts["feedback_window_reference"], **line)
 
 
 class _Stopper:
@@ -412,6 +443,8 @@ class DwCorrector:
         s = self.settings
         summary: dict = {"status": "error", "stopped": False, "method": s.method, "mode": self.opts.get("mode"),
                          "response": s.response, "settings": dataclasses.asdict(s)}
+        if self.opts.get("mode") == "feedback":
+            summary["window_reference"] = self.opts["feedback_window_reference"]
         result = None
         failure: BaseException | None = None
         beat_done = threading.Event()
@@ -428,17 +461,19 @@ class DwCorrector:
                 self.info(f"correcting: {s.method}, {s.response} responses, {self.n_windows} window(s), "
                           f"{s.pulses} pulse(s) per reading")
                 if self.opts.get("mode") == "feedback":
-                    from clic_vacc.correction.feedback import FeedbackSettings, run_feedback
-                    line = dict(line_every=None)
+                    from clic_vacc.correction.feedback import run_feedback
+                    golden = None
                     if self.opts["feedback_line_every"] > 0:  # the golden orbit: the orbit found at start
                         g = self.iface.acquire(self.opts["feedback_golden_pulses"])
-                        line = dict(line_every=self.opts["feedback_line_every"],
-                                    line_gain=self.opts["feedback_line_gain"], golden=(g.x, g.y))
-                        self.info(f"feedback: whole-line orbit feedback every {line['line_every']} pulses, gain "
-                                  f"{line['line_gain']}, toward the orbit of {g.n_pulses} pulses at start")
-                    fb = FeedbackSettings(every=self.opts["feedback_every"], averages=self.opts["feedback_averages"],
-                                          gain=self.opts["feedback_gain"], responses_from=s.response, **line)
-                    self.info(f"feedback: a test pulse every {fb.every} pulses, gain {fb.gain}, until stopped")
+                        golden = (g.x, g.y)
+                        self.info(f"feedback: whole-line orbit feedback every {self.opts['feedback_line_every']} "
+                                  f"pulses, gain {self.opts['feedback_line_gain']}, toward the orbit of {g.n_pulses} "
+                                  f"pulses at start")
+                    fb = feedback_settings(self.opts, s, golden)
+                    self.info(f"feedback: a test pulse every {fb.every} pulses, gain {fb.gain}, until stopped"
+                              + ("" if fb.line_every is None else
+                                 f"; window steps toward {WINDOW_TOWARD[fb.window_reference]} "
+                                 f"(feedback_window_reference {fb.window_reference!r})"))
                     result = run_feedback(self.iface, s, fb, stop=stop.is_set, progress=self.on_feedback_step,
                                           applied=self.on_feedback_kicks)
                     summary.update(mode="feedback", beam=self.iface.beam_account(), steps=len(result.steps),

@@ -470,15 +470,41 @@ def test_bad_configuration_exits_2(tmp_path, case):
     assert word in text, text
 
 
-@pytest.mark.parametrize("params, word", [(dict(method="XX"), "XX"),
-                                           (dict(mode="feedback", feedback_line_every=1), "feedback_line_every")])
+@pytest.mark.parametrize("params, word", [
+    (dict(method="XX"), "XX"),
+    (dict(mode="feedback", feedback_line_every=1), "feedback_line_every"),
+    (dict(mode="feedback", feedback_line_every=10, feedback_window_reference="golden"), "one of zero, target, got 'golden'"),
+    (dict(mode="feedback", feedback_window_reference="target"), "needs mode feedback with feedback_line_every > 0"),
+    (dict(feedback_line_every=10, feedback_window_reference="target"), "got mode 'procedure'"),
+], ids=["method", "line_every_1", "reference_unknown", "target_without_line", "target_in_procedure"])
 def test_dw_corrector_bad_setting_exits_2(tmp_path, params, word):
-    """A bad method, or a line feedback of one pulse a step beside DW's test beams (no test pulse
-    would ever have a nominal partner of its kicks): exit 2 with the reason, before any machine."""
+    """A bad method, a line feedback of one pulse a step beside DW's test beams (no test pulse
+    would ever have a nominal partner of its kicks), an unknown window reference, or 'target'
+    (DW-guarded) without the line feedback whose golden orbit it steers toward: exit 2 with the
+    reason, before any machine (no machine runs here: reaching for one would be exit 3)."""
     done = _run_node(tmp_path, "dw_corrector", dict(params, timeout_s=1.0, linger_s=0.0))
     text = done.stdout + done.stderr
     assert done.returncode == 2 and "bad parameters" in text and "Traceback" not in text, text
     assert word in text, text
+
+
+def test_dw_corrector_feedback_settings_carry_the_window_reference():
+    """The node's feedback_* options make the FeedbackSettings run_feedback gets: 'target' with the
+    line feedback is DW-guarded (window steps toward the moved golden orbit); the default stays
+    'zero' (DW-golden); FeedbackSettings itself refuses 'target' without a line feedback."""
+    from clic_vacc.correction.settings import CorrectionSettings
+    from clic_vacc_nodes.dw_corrector import NODE_PARAMS, feedback_settings
+
+    opts = {k: default for k, (default, _, _) in NODE_PARAMS.items()} | dict(mode="feedback", feedback_line_every=10)
+    golden = (np.zeros(4), np.full(4, 1e-6))
+    s = CorrectionSettings()
+    fb = feedback_settings(opts, s, golden)
+    assert (fb.window_reference, fb.line_every, fb.line_gain) == ("zero", 10, opts["feedback_line_gain"])
+    guarded = feedback_settings(opts | dict(feedback_window_reference="target"), s, golden)
+    assert guarded.window_reference == "target" and guarded.golden is golden
+    assert feedback_settings(opts | dict(feedback_line_every=0), s).line_every is None
+    with pytest.raises(ValueError, match="needs the line feedback"):
+        feedback_settings(opts | dict(feedback_line_every=0, feedback_window_reference="target"), s)
 
 
 # ------------------------------------------------------------------ throttled logs and the start-up rule
