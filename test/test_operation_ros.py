@@ -47,10 +47,12 @@ def moving_short_machine(directory: Path) -> Path:
     return path
 
 
-@pytest.mark.parametrize("line_every", [0, 10], ids=["window-steps", "with-line-feedback"])
-def test_feedback_over_ros(tmp_path, line_every):
+@pytest.mark.parametrize("line_every, reference", [(0, "zero"), (10, "zero"), (10, "target")],
+                         ids=["window-steps", "with-line-feedback", "guarded"])
+def test_feedback_over_ros(tmp_path, line_every, reference):
     """The feedback over ROS on the drifting short A from the uncorrected machine; with_line_feedback:
-    the whole-line golden-orbit feedback beside it (DW-golden), its steps counted in the summary."""
+    the whole-line golden-orbit feedback beside it (DW-golden), its steps counted in the summary;
+    guarded: the same with feedback_window_reference 'target' (DW-guarded)."""
     machine = moving_short_machine(tmp_path)
     # a fixed pulse rate: free running (rate_hz 0), the machine time per feedback step depended on the
     # box's load (the line feedback's many kick changes under 4 CPU-bound jobs on 2 cores: 9x down, not 10x)
@@ -62,7 +64,7 @@ def test_feedback_over_ros(tmp_path, line_every):
         e_start = cv.from_float_array(first.data)[2]
         cmd = node_command("dw_corrector", dict(mode="feedback", feedback_every=10, feedback_averages=2,
                                                 feedback_gain=0.5, feedback_line_every=line_every, timeout_s=20.0,
-                                                linger_s=2.0),
+                                                linger_s=2.0, feedback_window_reference=reference),
                            allow_module_fallback=False)
         dw = start_process(cmd, run["env"], run["tmp"], "dw_corrector.log")
         try:
@@ -83,8 +85,11 @@ def test_feedback_over_ros(tmp_path, line_every):
         if line_every:  # a line step every 10 pulses, a window step every 40 (2 cycles of 2 test beams at 1/10)
             assert summary["line_steps"] >= 3 * summary["steps"], summary
             assert "whole-line orbit feedback every 10 pulses" in log
+            # which trajectory reference the window steps ran (the wiring itself: test_fault_contract.py)
+            assert f"(feedback_window_reference '{reference}')" in log, log[-4000:]
         else:
             assert summary["line_steps"] == 0, summary
+        assert summary["window_reference"] == reference, summary
         progress = [json.loads(m.data) for m in lis.snapshot(cv.TOPIC_PROGRESS)]
         beam = progress[-1]["beam"]
         assert beam["test_fraction"] == pytest.approx(0.1, abs=0.02), beam
@@ -111,4 +116,5 @@ def test_feedback_over_ros(tmp_path, line_every):
 
         e_end = lis.wait_for(settled, 30, "nominal pulses under the final kicks")
         print(f"\nfeedback over ROS: gamma eps_y {e_start:.3e} -> {e_end:.3e} m, beam {beam}")
+        print(f"window reference {reference}: rms vertical kicks at the stop {np.sqrt(np.mean(ry ** 2)) * 1e6:.2f} urad")
         assert e_end < 0.1 * e_start
