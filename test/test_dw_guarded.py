@@ -6,7 +6,9 @@ Short A (cut at 20 GeV: 32 correctors, 78 BPMs), static, the wake-free model's r
 name parses and bad values are refused before a pulse; DW-golden is unchanged (the same kicks
 with the default spelled out, and different from DW-guarded's); a guarded step at the target is
 the difference terms' step alone; and beside the line feedback, steps with (almost) nothing but
-the trajectory term pull the held orbit toward the BPM centres in DW-golden and not in DW-guarded.
+the trajectory term pull the held orbit toward the BPM centres in DW-golden and not in DW-guarded;
+a burst (DW-guarded:k/T) is DW-guarded for T s and then the line feedback alone, holding the
+orbit the steps reached.
 """
 import numpy as np
 import pytest
@@ -41,6 +43,15 @@ def test_the_name_parses_and_bad_values_are_refused_before_a_pulse():
     assert s.correction_settings().method == "DW"
     for bad in ("DW-guarded:1", "DW-guarded", "DW-guarded:2.5"):
         with pytest.raises(StrategyError):
+            Strategy.parse(bad)
+    # a burst (k/T): T > 0 s, finite, and only beside the line feedback
+    b = Strategy.parse("DW-guarded:10/900")
+    assert b.burst_s == 900.0 and b.name == "DW-guarded:10/900" and Strategy.parse(b.name) == b
+    for bad, why in (("DW-guarded:10/0", "must be > 0"), ("DW-guarded:10/nan", "must be > 0"),
+                     ("DW-guarded:10/x", "not a number"),
+                     ("golden-line:10/5", "beside the line feedback"), ("DW-feedback:10/5", "beside the line feedback"),
+                     ("periodic-DW:600/5", "beside the line feedback")):
+        with pytest.raises(StrategyError, match=why):
             Strategy.parse(bad)
     with pytest.raises(StrategyError, match="gain must be in"):
         Strategy.parse("DW-guarded:10", gain=1.5)
@@ -130,3 +141,42 @@ def test_the_guard_keeps_the_window_steps_from_pulling_the_held_orbit_toward_zer
     assert zero_rms < 0.8 * golden_rms, out  # toward zero: the orbit is pulled toward the BPM centres
     assert guard_walk < 0.2 * zero_walk, out  # toward the target: it stays
     assert abs(guard_rms - golden_rms) < 0.1 * golden_rms, out
+
+
+@pytest.mark.timeout(300)  # about 10 s unloaded
+def test_a_burst_stops_the_window_steps_and_holds_the_orbit_they_reached():
+    """DW-guarded:10/T: the first T s are DW-guarded:10 bit for bit (the same steps, the same kicks,
+    the same golden orbit as the steps left it); after them no test pulse is made, no window step is
+    taken, and the line feedback holds the orbit the steps reached, not the golden orbit of the start."""
+    settings = CorrectionSettings(method="DW", response="wakefree")
+    burst = 200  # pulses: 4 s at 50 Hz
+
+    def start():
+        iface = _short()
+        resp = _responses(iface, settings)
+        return iface, resp, iface.acquire(50)
+
+    iface, resp, g = start()  # the burst alone, as run_feedback (it gives the golden orbit at the end)
+    fb = FeedbackSettings(every=10, averages=2, gain=0.1, max_pulses=burst, line_every=LINE_PULSES,
+                          line_gain=LINE_GAIN, golden=(g.x, g.y), window_reference="target",
+                          responses_from=lambda _i, conds: {c: resp[c] for c in conds})
+    kicks_alone = []
+    alone = run_feedback(iface, settings, fb, progress=lambda e: kicks_alone.append((e["kicks_x"], e["kicks_y"])))
+    tests_alone = iface.beam_account()["pulses_test_pattern"]
+    moved = float(np.sqrt(np.mean((alone.golden[1] - g.y) ** 2)))
+    assert len(alone.steps) >= 3 and tests_alone == burst // 10 and moved > 0
+
+    iface, resp, g = start()
+    s = Strategy.parse(f"DW-guarded:10/{burst / 50.0:g}")
+    assert s.burst_s == 4.0 and s.name == "DW-guarded:10/4"
+    kicks_at_burst = []
+    run = run_strategy(iface, s, 3 * burst, responses=resp, dw=settings, golden=(g.x, g.y),
+                       progress=lambda e: kicks_at_burst.append((e["kicks_x"], e["kicks_y"])))
+    assert run.steps == len(alone.steps) and run.pulses == 3 * burst
+    assert all(np.array_equal(a, b) for a, b in zip(kicks_at_burst[-1], kicks_alone[-1]))  # the same steps
+    assert iface.beam_account()["pulses_test_pattern"] == tests_alone  # no test pulse after the burst
+    assert run.line_steps > 3 * burst // LINE_PULSES - 5  # the line feedback ran on through the hold
+    u = iface.acquire(100)
+    to_reached = float(np.sqrt(np.mean((u.y - alone.golden[1]) ** 2)))
+    to_start = float(np.sqrt(np.mean((u.y - g.y) ** 2)))
+    assert to_reached < 0.3 * to_start, (to_reached, to_start, moved)  # it holds where the steps went

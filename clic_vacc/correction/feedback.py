@@ -113,6 +113,7 @@ class FeedbackResult:
     line_steps: int = 0  # steps of the whole-line orbit feedback (FeedbackSettings.line_every)
     stopped: bool = False
     beam: dict = field(default_factory=dict)  # the interface's beam account at the end
+    golden: tuple | None = None  # beside the line feedback: its golden orbit (x, y) [m] at the end, as the steps moved it
 
 
 def test_beams(settings: CorrectionSettings, bpm_resolution: float) -> list[tuple[BeamCondition, float]]:
@@ -210,6 +211,8 @@ def _run(iface, settings, fb, stop, progress, applied=None) -> FeedbackResult:
         except Exception:
             if ok:  # after a fault the fault is the news, not this
                 raise
+    if result.golden is not None:  # the line loop's live target: keep it as it ended
+        result.golden = tuple(np.asarray(g, dtype=float).copy() for g in result.golden)
     meas_kx, meas_ky = iface.correctors()
     result.kicks_x, result.kicks_y = np.asarray(meas_kx).copy(), np.asarray(meas_ky).copy()
     result.pulses_used = iface.pulses_used() - p0
@@ -347,6 +350,7 @@ def _line_loop(iface, settings, fb, terms, resp, result, stopped, done, progress
     n_bpm = lay.n_bpms
     target = [np.zeros(n_bpm), np.zeros(n_bpm)] if fb.golden is None else \
         [np.asarray(fb.golden[p], dtype=float).copy() for p in (0, 1)]
+    result.golden = target  # moved in place by the window steps; _run copies it at the end
     cs, bs = np.asarray(lay.corrector_s, dtype=float), np.asarray(lay.bpm_s, dtype=float)
     nominal_pop = lay.nominal_population
 

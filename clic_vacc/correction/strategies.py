@@ -119,7 +119,11 @@ class Strategy:
 
     every: a test pulse every `every` pulses (DW-feedback, DW-golden, DW-guarded, DFS-online, DFS-golden; >= 2);
     period_s: machine time between the starts of two procedures [s] (periodic-DW; > 0);
-    pulses: nominal pulses per one-to-one step (>= 2)."""
+    pulses: nominal pulses per one-to-one step (>= 2);
+    burst_s: beside the line feedback only (DW-golden, DW-guarded, DFS-golden; name `kind:k/T`): the
+    window steps and their test pulses stop after T s of machine time [s] (> 0), and the line
+    feedback then holds the golden orbit as the steps left it (golden-line) for the rest of the run;
+    None: the steps go on to the end."""
 
     kind: str
     every: int | None = None
@@ -127,6 +131,7 @@ class Strategy:
     pulses: int | None = None
     gain: float | None = None  # None: DW_GOLDEN_GAIN for DW-golden, DW-guarded and DFS-golden, else 0.5
     averages: int = 2
+    burst_s: float | None = None
 
     def __post_init__(self):
         if self.gain is None:  # frozen: set once, here
@@ -149,11 +154,19 @@ class Strategy:
             raise StrategyError(f"{self.kind}: gain must be in (0, 1], got {self.gain!r}")
         if isinstance(self.averages, bool) or int(self.averages) != self.averages or self.averages < 1:
             raise StrategyError(f"{self.kind}: averages must be an integer >= 1, got {self.averages!r}")
+        if self.burst_s is not None:
+            if self.kind not in LINED:
+                raise StrategyError(f"{self.kind}: a burst (k/T) is for the window steps beside the line feedback "
+                                    f"({', '.join(LINED)}) only")
+            if isinstance(self.burst_s, bool) or not isinstance(self.burst_s, (int, float)) \
+                    or not math.isfinite(self.burst_s) or self.burst_s <= 0:
+                raise StrategyError(f"{self.kind}: the burst T must be > 0 s, got {self.burst_s!r}")
 
     @classmethod
     def parse(cls, text: str, **options) -> "Strategy":
         """'none', 'one-to-one[:N]', 'golden-orbit[:N]', 'golden-line[:N]', 'periodic-DW:T',
-        'DW-feedback:k', 'DW-golden:k', 'DW-guarded:k', 'DFS-online:k', 'DFS-golden:k';
+        'DW-feedback:k', 'DW-golden:k', 'DW-guarded:k', 'DFS-online:k', 'DFS-golden:k', and for the
+        last three 'kind:k/T' (window steps for the first T s only, burst_s);
         options: gain, averages (StrategyError on anything else)."""
         unknown = set(options) - {"gain", "averages"}
         if unknown:
@@ -169,6 +182,16 @@ class Strategy:
             return cls(kind, pulses=DEFAULT_PULSES[kind], **options)
         if not sep or not arg:
             raise StrategyError(f"strategy {kind!r} needs its parameter: {kind}:<{_PARAM[kind]}>")
+        burst = None
+        if "/" in arg:  # kind:k/T, a burst of window steps (LINED kinds; __post_init__ refuses the others)
+            arg, _, t = arg.partition("/")
+            try:
+                burst = float(t)
+            except ValueError:
+                raise StrategyError(f"strategy {kind!r}: burst {t!r} is not a number of seconds") from None
+            if kind not in LINED:
+                raise StrategyError(f"{kind}: a burst (k/T) is for the window steps beside the line feedback "
+                                    f"({', '.join(LINED)}) only")
         try:
             value = float(arg)
         except ValueError:
@@ -177,6 +200,8 @@ class Strategy:
             return cls(kind, period_s=value, **options)
         if not value.is_integer():
             raise StrategyError(f"strategy {kind!r}: {_PARAM[kind]} must be an integer, got {arg!r}")
+        if burst is not None:
+            return cls(kind, every=int(value), burst_s=burst, **options)  # __post_init__ checks T
         if kind in DEFAULT_PULSES:
             return cls(kind, pulses=int(value), **options)
         return cls(kind, every=int(value), **options)
@@ -190,7 +215,7 @@ class Strategy:
             return self.kind if self.pulses == DEFAULT_PULSES[self.kind] else f"{self.kind}:{self.pulses}"
         if self.kind == "periodic-DW":
             return f"periodic-DW:{self.period_s:g}"
-        return f"{self.kind}:{self.every}"
+        return f"{self.kind}:{self.every}" + ("" if self.burst_s is None else f"/{self.burst_s:g}")
 
     @property
     def nominal_test_fraction(self) -> float:
@@ -312,8 +337,16 @@ def run_strategy(iface: MachineInterface, strategy: Strategy, duration_pulses: i
             run.steps += 1
             if progress is not None:
                 progress(entry)
+        if strategy.burst_s is not None:  # window steps for the burst only (run_feedback ends the pattern)
+            fb.max_pulses = min(end - p0, max(1, int(round(strategy.burst_s * 50.0))))
         res = run_feedback(iface, settings, fb, progress=step)
         run.line_steps = res.line_steps
+        if strategy.burst_s is not None and iface.pulses_used() < end:
+            # then golden-line toward the golden orbit as the steps left it: the orbit they reached is held
+            hold = FeedbackSettings(line_every=LINE_PULSES, line_gain=LINE_GAIN, golden=res.golden,
+                                    **dict(given, max_pulses=end - iface.pulses_used()))
+            line_settings = Strategy("golden-line", pulses=LINE_PULSES).correction_settings(dw)
+            run.line_steps += run_feedback(iface, line_settings, hold).line_steps
     run.pulses = iface.pulses_used() - p0
     run.beam = iface.beam_account()
     return run
