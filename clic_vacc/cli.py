@@ -426,7 +426,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="comma list (correction/strategies.py): none, one-to-one[:N pulses a step], golden-orbit[:N], "
                          "golden-line[:N] (whole line), periodic-DW:T [s], DW-feedback:k, DW-golden:k (beside "
                          "golden-line), DW-guarded:k (DW-golden, window steps toward the moved golden orbit), "
-                         "DFS-online:k, DFS-golden:k (beside golden-line) (a test pulse every k pulses)")
+                         "DFS-online:k, DFS-golden:k (beside golden-line) (a test pulse every k pulses); "
+                         "DW-golden, DW-guarded, DFS-golden also as kind:k/T (window steps for the first T s, "
+                         "then golden-line holds the orbit they reached)")
     sp.add_argument("--duration", type=float, default=3600.0, help="machine time of each run [s]")
     sp.add_argument("--sample", type=float, default=30.0, help="machine time per recorded sample [s]")
     sp.add_argument("--profile", default="operational:noisy", help="parameter profile ('' = none), before --set")
