@@ -111,6 +111,12 @@ class StrategyError(ValueError):
     """A strategy name or parameter that cannot run."""
 
 
+def _check_burst_kind(kind: str) -> None:
+    if kind not in LINED:
+        raise StrategyError(f"{kind}: a burst (k/T) is for the window steps beside the line feedback "
+                            f"({', '.join(LINED)}) only")
+
+
 @dataclass(frozen=True)
 class Strategy:
     """One strategy: kind (KINDS) and its parameter; gain [1] (default 0.5; the window steps of
@@ -155,9 +161,7 @@ class Strategy:
         if isinstance(self.averages, bool) or int(self.averages) != self.averages or self.averages < 1:
             raise StrategyError(f"{self.kind}: averages must be an integer >= 1, got {self.averages!r}")
         if self.burst_s is not None:
-            if self.kind not in LINED:
-                raise StrategyError(f"{self.kind}: a burst (k/T) is for the window steps beside the line feedback "
-                                    f"({', '.join(LINED)}) only")
+            _check_burst_kind(self.kind)
             if isinstance(self.burst_s, bool) or not isinstance(self.burst_s, (int, float)) \
                     or not math.isfinite(self.burst_s) or self.burst_s <= 0:
                 raise StrategyError(f"{self.kind}: the burst T must be > 0 s, got {self.burst_s!r}")
@@ -189,9 +193,7 @@ class Strategy:
                 burst = float(t)
             except ValueError:
                 raise StrategyError(f"strategy {kind!r}: burst {t!r} is not a number of seconds") from None
-            if kind not in LINED:
-                raise StrategyError(f"{kind}: a burst (k/T) is for the window steps beside the line feedback "
-                                    f"({', '.join(LINED)}) only")
+            _check_burst_kind(kind)  # here too: the other kinds' own checks would speak first
         try:
             value = float(arg)
         except ValueError:
