@@ -163,11 +163,19 @@ def test_a_strangers_rejected_request_is_reported_and_the_correction_goes_on(mac
         for i in range(n_strange):  # back to back, as `ros2 topic pub -r 5` at a higher rate
             lis.pubs["x"].publish(Float64MultiArray(data=[math.nan]))
         lis.wait_for(lambda: len(rejected()) >= n0 + n_strange, 10, "the machine's rejections")
-        assert dw.poll() is None, "the run ended before the rejections came: make it longer (pulses)"
+        in_time.append(dw.poll() is None)
 
     try:
-        # 4 pulses per reading: a run long enough for the strangers' requests to come in its middle
-        out = run_corrector(machine, {"pulses": 4}, during=strangers)
+        # A run long enough for the strangers' requests to come in its middle: 4 pulses per reading on an
+        # idle box; under load the run can end first, so the same run is repeated longer (the question is
+        # what the corrector does with them, not how fast the box is).
+        for pulses in (4, 16, 64):
+            in_time = []
+            out = run_corrector(machine, {"pulses": pulses}, during=strangers)
+            if in_time == [True]:
+                break
+            reset_machine(machine)
+        assert in_time == [True], "the run ended before the rejections came, even at 64 pulses per reading"
         log, s = out["log"], out["summary"]
         assert out["rc"] == 0, log[-4000:]
         assert s["status"] == "done", s.get("error")
