@@ -180,3 +180,38 @@ def test_a_burst_stops_the_window_steps_and_holds_the_orbit_they_reached():
     to_reached = float(np.sqrt(np.mean((u.y - alone.golden[1]) ** 2)))
     to_start = float(np.sqrt(np.mean((u.y - g.y) ** 2)))
     assert to_reached < 0.3 * to_start, (to_reached, to_start, moved)  # it holds where the steps went
+
+
+@pytest.mark.timeout(300)  # a few s unloaded
+def test_the_burst_function_reports_its_end_and_counts_line_steps_over_burst_and_hold():
+    """run_feedback_burst (what run_strategy's bursts and dw_corrector's feedback_burst_s run): its
+    burst_ended comes once, at the burst's length in machine pulses, with the window steps and the beam
+    account then; `applied` counts the line steps on across the hold, and its last kicks are the
+    machine's; no test pulse after the burst; a burst without the line feedback, or of 0 pulses, is
+    refused before a pulse."""
+    from clic_vacc.correction.feedback import run_feedback_burst
+
+    settings = CorrectionSettings(method="DW", response="wakefree")
+    iface = _short()
+    resp = _responses(iface, settings)
+    g = iface.acquire(50)
+    fb = FeedbackSettings(every=10, averages=2, gain=0.1, max_pulses=400, line_every=LINE_PULSES,
+                          line_gain=LINE_GAIN, golden=(g.x, g.y), window_reference="target",
+                          responses_from=lambda _i, conds: {c: resp[c] for c in conds})
+    p0 = iface.pulses_used()
+    for bad in (dict(fb=FeedbackSettings(every=10, max_pulses=100), burst_pulses=100), dict(fb=fb, burst_pulses=0)):
+        with pytest.raises(ValueError, match="burst"):
+            run_feedback_burst(iface, settings, bad["fb"], bad["burst_pulses"])
+    assert iface.pulses_used() == p0
+    ends, applied = [], []
+    res = run_feedback_burst(iface, settings, fb, 150, applied=applied.append,
+                             burst_ended=lambda b: ends.append((b, iface.beam_account()["pulses_test_pattern"])))
+    assert len(ends) == 1 and ends[0][0]["ended"] and 150 <= ends[0][0]["machine_pulses"] < 150 + LINE_PULSES
+    burst, tests_at_end = ends[0]
+    assert res.burst == burst and burst["steps"] == len(res.steps) >= 2
+    assert iface.beam_account()["pulses_test_pattern"] == tests_at_end == burst["beam"]["pulses_test_pattern"]
+    assert res.pulses_used == iface.pulses_used() - p0 and 400 <= res.pulses_used < 400 + LINE_PULSES
+    counts = [a["line_steps"] for a in applied]
+    assert counts == sorted(counts) and counts[-1] == res.line_steps > burst["line_steps"] + 20
+    kx, ky = iface.correctors()
+    assert np.array_equal(applied[-1]["kicks_x"], kx) and np.array_equal(applied[-1]["kicks_y"], ky)

@@ -135,6 +135,12 @@ class MachineInterface(abc.ABC):
         """Pulses consumed so far (including settling); for accounting."""
         return 0
 
+    def pulses_elapsed(self) -> int:
+        """Machine pulses since the interface began, read or not: machine time (pulse n at
+        n / 50 s) by pulse ids. Default pulses_used(): a machine that pulses only when asked
+        (InProcessMachine counts every pulse it makes); RosMachine counts the ids that went by."""
+        return self.pulses_used()
+
     # ------------------------------------------------- operation (test pulses)
     def set_test_pattern(self, pattern) -> None:
         """Interleave test pulses with the luminosity beam (engine.test_pattern.TestPattern,

@@ -28,9 +28,15 @@ toward zero (orbit feedback).
 On stop the pattern is switched off and every applied kick is known
 (FeedbackResult); the interface's faults (foreign change, machine lost)
 propagate unchanged, as from the procedure.
+
+`run_feedback_burst`: the window steps beside the line feedback for a burst of
+machine time only (pulse ids: pulse n at n / 50 s), then the line feedback
+alone, holding the golden orbit the steps left, with the pattern off (the
+operation study's DW-guarded:k/T; dw_corrector's feedback_burst_s).
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -114,6 +120,8 @@ class FeedbackResult:
     stopped: bool = False
     beam: dict = field(default_factory=dict)  # the interface's beam account at the end
     golden: tuple | None = None  # beside the line feedback: its golden orbit (x, y) [m] at the end, as the steps moved it
+    # run_feedback_burst: when the burst of window steps ended (None: not a burst run); see there
+    burst: dict | None = None
 
 
 def test_beams(settings: CorrectionSettings, bpm_resolution: float) -> list[tuple[BeamCondition, float]]:
@@ -164,7 +172,74 @@ def run_feedback(iface: MachineInterface, settings: CorrectionSettings, fb: Feed
         return _run(iface, settings, fb, stop, progress, applied)
 
 
-def _run(iface, settings, fb, stop, progress, applied=None) -> FeedbackResult:
+def run_feedback_burst(iface: MachineInterface, settings: CorrectionSettings, fb: FeedbackSettings, burst_pulses: int,
+                       stop: Callable[[], bool] | None = None,
+                       progress: Callable[[dict], None] | None = None,
+                       applied: Callable[[dict], None] | None = None,
+                       burst_ended: Callable[[dict], None] | None = None) -> FeedbackResult:
+    """The feedback in a burst: window steps beside the line feedback for `burst_pulses` pulses of
+    machine time, then the line feedback alone, holding the golden orbit as the window steps left
+    it (FeedbackResult.golden), the test pattern off, until stop() or fb.max_pulses.
+
+    burst_pulses: machine pulses (>= 1; pulse n at n / 50 s) counted from the start of the window
+    steps (after the start-up's response measurement), by the interface's pulse ids
+    (MachineInterface.pulses_elapsed: over ROS the pulses that went by, read or not); the burst ends
+    at the first step boundary at or after it. fb: as run_feedback's, with the line feedback
+    (line_every) whose golden orbit the hold keeps; its max_pulses counts burst and hold together,
+    as run_feedback counts its loop. The responses of the start-up serve the hold too (none is
+    measured again). progress: each window step (the burst's only); applied: every kick change
+    confirmed, line_steps counted over burst and hold; burst_ended: called once when the burst
+    ends by its length, before the hold, with FeedbackResult.burst's dict.
+    -> the whole run's FeedbackResult (steps: the burst's window steps; line_steps: burst and
+    hold); .burst: burst_pulses, ended (True if it ran its length), and at its end pulses_used
+    and machine_pulses (since the window steps began), steps, line_steps, beam (the beam account)."""
+    from threadpoolctl import threadpool_limits
+
+    if isinstance(burst_pulses, bool) or int(burst_pulses) != burst_pulses or burst_pulses < 1:
+        raise ValueError(f"feedback: a burst must last a whole number of pulses >= 1, got {burst_pulses!r}")
+    if fb.line_every is None:
+        raise ValueError("feedback: a burst needs the line feedback (line_every): it holds the orbit after the burst")
+    cache: dict = {}
+
+    def responses(it, conds):  # the start-up's, measured once, kept for the hold
+        got = fb.responses_from(it, conds) if callable(fb.responses_from) else \
+            measure_responses(it, dataclasses.replace(settings, response=fb.responses_from), conds)
+        cache.update(got)
+        return got
+
+    marks: dict = {}
+    with threadpool_limits(limits=1, user_api="blas"):
+        res = _run(iface, settings, dataclasses.replace(fb, responses_from=responses), stop, progress, applied,
+                   burst_pulses=int(burst_pulses), marks=marks)
+    machine = iface.pulses_elapsed() - marks["elapsed_loop"]
+    res.burst = dict(burst_pulses=int(burst_pulses), ended=not res.stopped and machine >= burst_pulses,
+                     pulses_used=iface.pulses_used(), machine_pulses=machine, steps=len(res.steps),
+                     line_steps=res.line_steps, beam=res.beam)
+    if not res.burst["ended"]:
+        return res  # stopped, or fb.max_pulses came first
+    if burst_ended is not None:
+        burst_ended(dict(res.burst))
+    left = None if fb.max_pulses is None else int(fb.max_pulses) - (iface.pulses_used() - marks["pulses_loop"])
+    if left is not None and left <= 0:
+        return res
+    burst_line = res.line_steps
+    hold = FeedbackSettings(line_every=fb.line_every, line_gain=fb.line_gain, golden=res.golden, max_pulses=left,
+                            responses_from=lambda _it, conds: {c: cache[c] for c in conds})
+    hold_applied = None if applied is None else \
+        (lambda d: applied(dict(d, line_steps=d["line_steps"] + burst_line)))
+    p_hold = iface.pulses_used()
+    # the line feedback alone: the method's settings as one-to-one (no test beam, so no pattern is set)
+    with threadpool_limits(limits=1, user_api="blas"):
+        held = _run(iface, dataclasses.replace(settings, method="one-to-one", schedule=[]), hold, stop, None,
+                    hold_applied)
+    res.kicks_x, res.kicks_y = held.kicks_x, held.kicks_y
+    res.line_steps = burst_line + held.line_steps
+    res.pulses_used += iface.pulses_used() - p_hold
+    res.stopped, res.beam, res.golden = held.stopped, held.beam, held.golden
+    return res
+
+
+def _run(iface, settings, fb, stop, progress, applied=None, burst_pulses=None, marks=None) -> FeedbackResult:
     lay = iface.layout
     terms = test_beams(settings, lay.bpm_resolution)
     if not terms and settings.method != "one-to-one":
@@ -181,7 +256,6 @@ def _run(iface, settings, fb, stop, progress, applied=None) -> FeedbackResult:
     if callable(fb.responses_from):
         resp = fb.responses_from(iface, conds)
     else:
-        import dataclasses
         resp = measure_responses(iface, dataclasses.replace(settings, response=fb.responses_from), conds)
     response_pulses = iface.pulses_used() - p0
     kx, ky = (np.asarray(v, dtype=float).copy() for v in iface.correctors())
@@ -189,9 +263,13 @@ def _run(iface, settings, fb, stop, progress, applied=None) -> FeedbackResult:
     if terms:  # one-to-one reads the nominal pulses only: no pattern
         iface.set_test_pattern(pattern_of(fb.every, [c for c, _ in terms]))
     p_loop = iface.pulses_used()  # max_pulses counts the feedback's own pulses, after the start-up
+    elapsed_loop = iface.pulses_elapsed()  # a burst counts machine time (pulse ids), from here too
+    if marks is not None:
+        marks.update(pulses_loop=p_loop, elapsed_loop=elapsed_loop)
 
     def done() -> bool:
-        return fb.max_pulses is not None and iface.pulses_used() - p_loop >= fb.max_pulses
+        return (fb.max_pulses is not None and iface.pulses_used() - p_loop >= fb.max_pulses) or \
+            (burst_pulses is not None and iface.pulses_elapsed() - elapsed_loop >= burst_pulses)
 
     loop = _line_loop if fb.line_every is not None else _window_loop
     ok = False
@@ -415,4 +493,4 @@ def _line_loop(iface, settings, fb, terms, resp, result, stopped, done, progress
 
 
 __all__ = ["FeedbackResult", "FeedbackSettings", "RESPONSES", "WINDOW_REFERENCES", "line_inverse", "measure_responses",
-           "pattern_of", "run_feedback"]
+           "pattern_of", "run_feedback", "run_feedback_burst"]

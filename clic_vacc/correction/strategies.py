@@ -79,7 +79,7 @@ from dataclasses import dataclass, field
 from typing import Callable
 
 from ..control.interface import MachineInterface
-from .feedback import FeedbackSettings, run_feedback
+from .feedback import FeedbackSettings, run_feedback, run_feedback_burst
 from .loop import run_correction
 from .settings import NOMINAL, CorrectionSettings
 
@@ -339,16 +339,11 @@ def run_strategy(iface: MachineInterface, strategy: Strategy, duration_pulses: i
             run.steps += 1
             if progress is not None:
                 progress(entry)
-        if strategy.burst_s is not None:  # window steps for the burst only (run_feedback ends the pattern)
-            fb.max_pulses = min(end - p0, max(1, int(round(strategy.burst_s * 50.0))))
-        res = run_feedback(iface, settings, fb, progress=step)
+        if strategy.burst_s is None:
+            res = run_feedback(iface, settings, fb, progress=step)
+        else:  # window steps for the burst only, then golden-line holding the golden orbit as they left it
+            res = run_feedback_burst(iface, settings, fb, max(1, int(round(strategy.burst_s * 50.0))), progress=step)
         run.line_steps = res.line_steps
-        if strategy.burst_s is not None and iface.pulses_used() < end:
-            # then golden-line toward the golden orbit as the steps left it: the orbit they reached is held
-            hold = FeedbackSettings(line_every=LINE_PULSES, line_gain=LINE_GAIN, golden=res.golden,
-                                    **dict(given, max_pulses=end - iface.pulses_used()))
-            line_settings = Strategy("golden-line", pulses=LINE_PULSES).correction_settings(dw)
-            run.line_steps += run_feedback(iface, line_settings, hold).line_steps
     run.pulses = iface.pulses_used() - p0
     run.beam = iface.beam_account()
     return run
