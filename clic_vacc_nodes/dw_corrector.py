@@ -47,6 +47,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import signal
 import sys
 import threading
@@ -105,6 +106,10 @@ NODE_PARAMS: dict[str, tuple[Any, str, tuple | None]] = {
                                   "term steers toward, 'zero' (the BPM centres, as the procedure: DW-golden) or "
                                   "'target' (the golden orbit as the earlier window steps moved it: DW-guarded; "
                                   "docs/operation.md, \"The DW-golden runaway\")", None),
+    "feedback_burst_s": (0.0, "feedback (with feedback_line_every): 0 (off), or machine time [s] (pulse ids, 50 per s) "
+                         "of window steps, after which the test pattern is switched off and the whole-line orbit "
+                         "feedback alone holds the golden orbit the window steps left, until stopped (the study's "
+                         "DW-guarded:k/T; clic_vacc.correction.feedback.run_feedback_burst)", None),
 }
 MODES = ("procedure", "feedback")
 
@@ -175,6 +180,14 @@ def settings_from_node(node: Node):
             raise ValueError(f"feedback_window_reference {reference!r} steers toward the line feedback's golden "
                              f"orbit: it needs mode feedback with feedback_line_every > 0 (got mode "
                              f"{opts['mode']!r}, feedback_line_every {opts['feedback_line_every']})")
+        burst = opts["feedback_burst_s"]
+        if isinstance(burst, bool) or not isinstance(burst, (int, float)) or not math.isfinite(burst) or burst < 0:
+            raise ValueError(f"feedback_burst_s must be 0 (off) or a finite machine time > 0 s, got {burst!r}")
+        if burst > 0 and not (opts["mode"] == "feedback" and opts["feedback_line_every"] > 0):
+            # the hold after the burst is the line feedback: without it there is nothing to hold the orbit
+            raise ValueError(f"feedback_burst_s {burst:g} s ends the window steps and leaves the line feedback "
+                             f"holding the orbit: it needs mode feedback with feedback_line_every > 0 (got mode "
+                             f"{opts['mode']!r}, feedback_line_every {opts['feedback_line_every']})")
         return settings, opts
     except (ValueError, TypeError, yaml.YAMLError) as exc:
         raise BadParameters(f"bad parameters: {exc}") from None
@@ -196,6 +209,14 @@ def feedback_settings(opts: dict, settings, golden=None):
     return FeedbackSettings(every=opts["feedback_every"], averages=opts["feedback_averages"],
                             gain=opts["feedback_gain"], responses_from=settings.response,
                             window_reference=opts["feedback_window_reference"], **line)
+
+
+def burst_pulses(opts: dict) -> int:
+    """The burst's machine pulses of the node's feedback_burst_s (0: no burst): pulse n at n / 50 s."""
+    from clic_vacc.correction.strategies import burst_pulses as of_seconds
+
+    burst = float(opts.get("feedback_burst_s", 0.0))
+    return of_seconds(burst) if burst > 0 else 0
 
 
 class _Stopper:
@@ -260,6 +281,7 @@ class DwCorrector:
         self.n_windows = 0
         self.last_kicks = None  # kicks after the last completed window iteration (feedback: the last step applied)
         self.line_steps = 0  # the feedback's whole-line steps applied so far (feedback_line_every)
+        self.burst_end = None  # feedback_burst_s: the burst's end (run_feedback_burst's dict, and when)
         self._last_log = time.monotonic()
 
     def info(self, line: str) -> None:
@@ -325,14 +347,39 @@ class DwCorrector:
         self._last_step = (f"feedback line step {n}, after {len(self.windows)} window step(s)" if n
                            else f"feedback step {len(self.windows)}")  # the window step about to be reported
 
+    def on_burst_end(self, burst: dict) -> None:
+        """The burst of window steps ended (feedback_burst_s): the pattern is off, the line feedback alone
+        holds the golden orbit from here. Said in the log, on /diagnostics, on progress (event
+        'burst_ended') and, at the end, in the summary (`burst`)."""
+        from clic_vacc.engine.ground_motion import PULSE_RATE
+
+        it = self.iface
+        end = dict(burst, burst_s=float(self.opts["feedback_burst_s"]), ended=True,
+                   machine_s=burst["machine_pulses"] / PULSE_RATE, pulses_elapsed=it.pulses_elapsed(),
+                   elapsed_s=time.monotonic() - self.t0)
+        self.burst_end = end
+        b = end["beam"]
+        self.info(f"feedback burst ended after {end['machine_s']:.1f} s of machine time of window steps "
+                  f"({end['machine_pulses']} pulses by pulse ids, {end['steps']} window steps, {end['line_steps']} "
+                  f"line steps; {end['pulses_elapsed']} pulses since connecting); test pattern off, the whole-line "
+                  f"orbit feedback alone holds the golden orbit the steps left; beam {b}")
+        self.diag(DiagnosticStatus.OK, "feedback burst ended: test pattern off, line feedback holding",
+                  burst_s=end["burst_s"], machine_s=f"{end['machine_s']:.2f}", window_steps=end["steps"],
+                  line_steps=end["line_steps"], pulses_elapsed=end["pulses_elapsed"],
+                  pulses_test_pattern=b.get("pulses_test_pattern"), test_fraction=b.get("test_fraction"))
+        msg = dict(end, event="burst_ended", method=self.settings.method, mode="feedback")
+        self.pub_progress.publish(String(data=json.dumps(cv.json_safe(msg))))
+
     def _heartbeat(self, done: threading.Event) -> None:
         """A line at least every HEARTBEAT_S while the correction runs."""
         while not done.wait(min(1.0, HEARTBEAT_S / 5)):
             if self.iface is None or time.monotonic() - self._last_log < HEARTBEAT_S:
                 continue
             w = self.windows[-1]["window"] + 2 if self.windows else 1
+            doing = f"working on window {w}/{self.n_windows}" if self.burst_end is None else \
+                f"holding the golden orbit ({self.line_steps} line steps; the burst ended)"
             try:
-                self.info(f"working on window {w}/{self.n_windows}: {self._counts()}")
+                self.info(f"{doing}: {self._counts()}")
             except Exception:  # noqa: BLE001 - shutting down
                 return
 
@@ -445,6 +492,7 @@ class DwCorrector:
                          "response": s.response, "settings": dataclasses.asdict(s)}
         if self.opts.get("mode") == "feedback":
             summary["window_reference"] = self.opts["feedback_window_reference"]
+            summary["burst_s"] = float(self.opts.get("feedback_burst_s", 0.0))
         result = None
         failure: BaseException | None = None
         beat_done = threading.Event()
@@ -474,8 +522,18 @@ class DwCorrector:
                               + ("" if fb.line_every is None else
                                  f"; window steps toward {WINDOW_TOWARD[fb.window_reference]} "
                                  f"(feedback_window_reference {fb.window_reference!r})"))
-                    result = run_feedback(self.iface, s, fb, stop=stop.is_set, progress=self.on_feedback_step,
-                                          applied=self.on_feedback_kicks)
+                    burst = burst_pulses(self.opts)
+                    if burst:
+                        from clic_vacc.correction.feedback import run_feedback_burst
+                        self.info(f"feedback: a burst: window steps for {self.opts['feedback_burst_s']:g} s of machine "
+                                  f"time ({burst} pulses by pulse ids), then the test pattern off and the whole-line "
+                                  f"orbit feedback alone holding the golden orbit they left, until stopped")
+                        result = run_feedback_burst(self.iface, s, fb, burst, stop=stop.is_set,
+                                                    progress=self.on_feedback_step, applied=self.on_feedback_kicks,
+                                                    burst_ended=self.on_burst_end)
+                    else:
+                        result = run_feedback(self.iface, s, fb, stop=stop.is_set, progress=self.on_feedback_step,
+                                              applied=self.on_feedback_kicks)
                     summary.update(mode="feedback", beam=self.iface.beam_account(), steps=len(result.steps),
                                    line_steps=result.line_steps)
                 else:
@@ -510,6 +568,8 @@ class DwCorrector:
                 summary.setdefault("beam", self.iface.beam_account())
                 summary.setdefault("steps", len(self.windows))
                 summary.setdefault("line_steps", self.line_steps)
+                if summary.get("burst_s"):  # when the burst ended (ended False: stopped before its end)
+                    summary["burst"] = self.burst_end or dict(burst_s=summary["burst_s"], ended=False)
             self.info(f"{status}: {self._counts()}")
         windows = getattr(result, "windows", self.windows) if result is not None else self.windows
         summary.update(windows=windows, n_windows=len({w["window"] for w in windows}))

@@ -48,6 +48,7 @@
     feedback_line_gain: 0.5         # feedback: gain of the whole-line orbit feedback
     feedback_golden_pulses: 100     # feedback: nominal pulses averaged at start for the golden orbit
     feedback_window_reference: "zero"  # feedback with feedback_line_every: window steps toward zero (DW-golden) or "target", the moved golden orbit (DW-guarded)
+    feedback_burst_s: 0.0           # feedback with feedback_line_every: 0 (off), or machine time [s] of window steps, then the pattern off and the line feedback alone holding the orbit they left (DW-guarded:k/T)
 # Example schedule (seed, machines B and C: DW in the first half, MW from
 # about 1500 m, the trajectory term stressed near the end):
 #   schedule: "[{until_s: 1500.0, method: DW}, {until_s: 2800.0, method: MW}, {until_s: .inf, method: MW, weight_abs: 10.0}]"

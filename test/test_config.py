@@ -99,6 +99,7 @@ def test_dw_corrector_params_file_matches_the_correction_settings(repo_root):
         else:
             assert value == default, f"{d['name']}: {value!r} in the file, {default!r} in CorrectionSettings"
     node_own = {"timeout_s", "linger_s", "mode", "feedback_every", "feedback_averages", "feedback_gain",
-                "feedback_line_every", "feedback_line_gain", "feedback_golden_pulses", "feedback_window_reference"}
+                "feedback_line_every", "feedback_line_gain", "feedback_golden_pulses", "feedback_window_reference",
+                "feedback_burst_s"}
     extra = set(params) - {d["name"] for d in setting_docs()} - node_own
     assert not extra, f"unknown parameters in config/dw_corrector.yaml: {sorted(extra)}"

@@ -484,11 +484,19 @@ def test_bad_configuration_exits_2(tmp_path, case):
     (dict(mode="feedback", feedback_line_every=10, feedback_window_reference="golden"), "one of zero, target, got 'golden'"),
     (dict(mode="feedback", feedback_window_reference="target"), "needs mode feedback with feedback_line_every > 0"),
     (dict(feedback_line_every=10, feedback_window_reference="target"), "got mode 'procedure'"),
-], ids=["method", "line_every_1", "reference_unknown", "target_without_line", "target_in_procedure"])
+    (dict(mode="feedback", feedback_line_every=10, feedback_burst_s=-1.0), "finite machine time > 0 s, got -1.0"),
+    (dict(mode="feedback", feedback_line_every=10, feedback_burst_s=".nan"), "finite machine time > 0 s, got nan"),
+    (dict(mode="feedback", feedback_line_every=10, feedback_burst_s=".inf"), "finite machine time > 0 s, got inf"),
+    (dict(mode="feedback", feedback_burst_s=30.0), "needs mode feedback with feedback_line_every > 0"),
+    (dict(feedback_line_every=10, feedback_burst_s=30.0), "got mode 'procedure'"),
+], ids=["method", "line_every_1", "reference_unknown", "target_without_line", "target_in_procedure", "burst_negative",
+        "burst_nan", "burst_inf", "burst_without_line", "burst_in_procedure"])
 def test_dw_corrector_bad_setting_exits_2(tmp_path, params, word):
     """A bad method, a line feedback of one pulse a step beside DW's test beams (no test pulse
-    would ever have a nominal partner of its kicks), an unknown window reference, or 'target'
-    (DW-guarded) without the line feedback whose golden orbit it steers toward: exit 2 with the
+    would ever have a nominal partner of its kicks), an unknown window reference, 'target'
+    (DW-guarded) without the line feedback whose golden orbit it steers toward, or a burst
+    (feedback_burst_s) that is negative, not finite, or without the line feedback that holds the
+    orbit after it: exit 2 with the
     reason, before any machine (no machine runs here: reaching for one would be exit 3)."""
     done = _run_node(tmp_path, "dw_corrector", dict(params, timeout_s=1.0, linger_s=0.0))
     text = done.stdout + done.stderr

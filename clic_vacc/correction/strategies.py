@@ -79,6 +79,7 @@ from dataclasses import dataclass, field
 from typing import Callable
 
 from ..control.interface import MachineInterface
+from ..engine.ground_motion import PULSE_RATE
 from .feedback import FeedbackSettings, run_feedback, run_feedback_burst
 from .loop import run_correction
 from .settings import NOMINAL, CorrectionSettings
@@ -266,6 +267,11 @@ class StrategyRun:
     beam: dict = field(default_factory=dict)  # the interface's beam account at the end
 
 
+def burst_pulses(burst_s: float) -> int:
+    """The machine pulses of a burst of `burst_s` seconds (> 0; pulse n at n / 50 s), at least 1."""
+    return max(1, int(round(float(burst_s) * PULSE_RATE)))
+
+
 def _nominal_pulses(iface: MachineInterface, n: int) -> None:
     while n > 0:
         k = min(CHUNK, n)
@@ -342,7 +348,7 @@ def run_strategy(iface: MachineInterface, strategy: Strategy, duration_pulses: i
         if strategy.burst_s is None:
             res = run_feedback(iface, settings, fb, progress=step)
         else:  # window steps for the burst only, then golden-line holding the golden orbit as they left it
-            res = run_feedback_burst(iface, settings, fb, max(1, int(round(strategy.burst_s * 50.0))), progress=step)
+            res = run_feedback_burst(iface, settings, fb, burst_pulses(strategy.burst_s), progress=step)
         run.line_steps = res.line_steps
     run.pulses = iface.pulses_used() - p0
     run.beam = iface.beam_account()
@@ -351,4 +357,4 @@ def run_strategy(iface: MachineInterface, strategy: Strategy, duration_pulses: i
 
 __all__ = ["CHUNK", "DEFAULT_PULSES", "DFS_ONLINE_DELTA", "DW_GOLDEN_GAIN", "KINDS", "LINED", "LINE_GAIN", "LINE_PULSES",
            "ONE_TO_ONE_PULSES", "ORBIT", "PATTERNED", "Strategy", "StrategyError", "StrategyRun", "TOWARD_TARGET",
-           "run_strategy"]
+           "burst_pulses", "run_strategy"]
