@@ -448,6 +448,89 @@ def test_feedback_a_machine_pulsing_too_rarely_times_out_exit_3_with_the_pattern
         reset_machine(machine)
 
 
+BURST_S = 10.0  # machine time [s] of window steps before the line feedback holds alone (500 pulses)
+
+
+def test_feedback_a_burst_ends_the_test_pulses_and_the_line_feedback_holds_until_stopped(machine):
+    """mode:=feedback with feedback_burst_s (DW-guarded:10/T over ROS): window steps and test pulses
+    for BURST_S s of machine time (pulse ids), then the pattern off (its acceptance comes before the
+    corrector says the burst ended, on progress, the log and /diagnostics) and no test pulse at all
+    on the BPM messages from its effective pulse on (every one nominal), no window step after it,
+    the beam spent on tests no longer growing, while the whole-line feedback goes on stepping (the
+    corrector revision climbs); SIGINT: exit 130, the pattern off, the nominal condition and the last
+    line step's kicks on the machine, the summary's `burst` saying when it ended."""
+    lis, nominal = machine["listener"], machine["nominal_population"]
+    seen = {}
+
+    def pattern_acks():
+        return [a for a in map(lambda m: json.loads(m.data), lis.snapshot(cv.TOPIC_REQUEST_ACK))
+                if a["topic"].endswith(cv.TOPIC_TEST_PATTERN) and a["accepted"]]
+
+    def burst_message():
+        return next((d for d in map(lambda m: json.loads(m.data), lis.snapshot(cv.TOPIC_PROGRESS))
+                     if d.get("event") == "burst_ended"), None)
+
+    def hold_then_stop(dw, lis):
+        seen["burst"] = lis.wait_for(lambda: burst_message() or dw.poll() is not None, 300, "the burst's end")
+        assert dw.poll() is None, f"dw_corrector ended early (status {dw.returncode}):\n{dw.log_path.read_text()}"
+        seen["acks"] = pattern_acks()  # on, then off: both before the corrector said the burst ended
+        seen["rev"] = _readback(lis)[0]
+        # the line feedback goes on: 10 more kick changes; and 300 pulses after the pattern's end
+        lis.wait_for(lambda: _readback(lis)[0] >= seen["rev"] + 10, 120, "line steps after the burst")
+        off = int(seen["acks"][-1]["effective_pulse"])
+        lis.wait_for(lambda: cv.decode_bpm(lis.latest(cv.TOPIC_BPM_Y)).pulse_id >= off + 300, 120,
+                     "300 pulses after the pattern went off")
+        dw.send_signal(signal.SIGINT)
+
+    params = dict(FEEDBACK, feedback_line_every=10, feedback_window_reference="target", feedback_burst_s=BURST_S)
+    try:
+        out = run_corrector(machine, params, during=hold_then_stop)
+        s, log, burst = out["summary"], out["log"], seen["burst"]
+        assert out["rc"] == 130 and s["status"] == "stopped", log[-4000:]
+        assert len(seen["acks"]) == 2, seen["acks"]  # the pattern on at the start, off at the burst's end
+        on, off = (int(a["effective_pulse"]) for a in seen["acks"])
+        # the burst: its machine time by pulse ids (a step boundary at or after T; how far after depends on
+        # how many pulses the free-running machine made while a step computed: not bounded here, the
+        # in-process test_dw_guarded.py bounds it to one line step)
+        assert burst["mode"] == "feedback" and burst["burst_s"] == BURST_S and burst["ended"], burst
+        assert burst["machine_pulses"] >= BURST_S * 50, burst
+        assert off - on >= BURST_S * 50, (on, off)
+        assert s["burst_s"] == BURST_S and s["burst"]["ended"] and s["burst"]["machine_pulses"] == burst["machine_pulses"]
+        assert "feedback burst ended after" in log and "holding the golden orbit" in log, log[-4000:]
+        assert any(st.name.endswith("dw_corrector/run") and "burst ended" in st.message
+                   for a in lis.snapshot(cv.TOPIC_DIAGNOSTICS) for st in a.status)
+        # no window step after the burst; the line feedback stepped on through the hold
+        steps = [p for p in out["progress"] if "step" in p]
+        assert out["progress"].index(burst) == len(out["progress"]) - 1, "a progress message after the burst's end"
+        assert len(steps) == burst["steps"] == s["steps"] >= 2, (len(steps), burst, s["steps"])
+        assert s["line_steps"] >= burst["line_steps"] + 10, (s["line_steps"], burst)
+        # the beam spent on tests stopped growing; its fraction falls
+        assert s["beam"]["pulses_test_pattern"] == burst["beam"]["pulses_test_pattern"] > 0, (s["beam"], burst["beam"])
+        assert s["beam"]["test_fraction"] < burst["beam"]["test_fraction"], (s["beam"], burst["beam"])
+        # the BPM messages: test beams during the burst, every pulse nominal from the pattern's end on
+        frames = [f for f in map(cv.decode_bpm, lis.snapshot(cv.TOPIC_BPM_Y)) if f.pulse_id >= on]
+        during = [f for f in frames if f.pulse_id < off]
+        after = [f for f in frames if f.pulse_id >= off]
+        assert [f for f in during if f.state.bunch_population < 0.5 * nominal], "no test pulse in the burst"
+        assert len(after) >= 250, len(after)  # a best-effort stream: most of the 300 pulses
+        assert all((f.state.bunch_population, f.state.energy_offset, f.state.quad_scale_f, f.state.quad_scale_d)
+                   == (nominal, 0.0, 1.0, 1.0) for f in after), [f.state for f in after if f.state.bunch_population
+                                                                  != nominal or f.state.energy_offset != 0.0][:3]
+        # the stop puts the machine back: pattern off, nominal condition, the last line step's kicks
+        assert s.get("test_pattern") == "off" and not s["left"] and "restore_error" not in s, s
+        st = _state(lis)
+        assert (st.bunch_population, st.energy_offset, st.quad_scale_f, st.quad_scale_d) == (nominal, 0.0, 1.0, 1.0), st
+        kicks = (_settings(s, "restored") | _settings(s, "unchanged"))["kicks_y"]
+        assert "feedback line step" in kicks["source"], kicks
+        _, _, rx, ry = _readback(lis)
+        np.testing.assert_array_equal(ry, np.array(kicks["value"]))
+        np.testing.assert_array_equal(np.array(s["kicks_y"]), ry)
+        _assert_no_test_pulse_after(lis, nominal)
+    finally:
+        _switch_pattern_off(lis)
+        reset_machine(machine)
+
+
 # ------------------------------------------------------------------ bad configuration
 def _run_node(tmp_path, exe, params, timeout=120):
     with ros_helpers.DomainLease() as domain_id:
