@@ -30,6 +30,17 @@ static machine before machine time 0). Parameters on the ROS side:
 in-process: FeedbackSettings(line_every, line_gain, golden). Everything
 else (window, figures, noise runs, verdict) is the same with or without it.
 
+Beside the line feedback, ``--window-reference target`` (default ``zero``)
+steers each window step's trajectory term toward the golden orbit as the
+earlier steps moved it (DW-guarded; ROS ``feedback_window_reference``,
+in-process FeedbackSettings.window_reference), and ``--burst-s T`` (default
+0: off) runs the window steps for T s of machine time only, then the line
+feedback alone holding the orbit they left, the pattern off (the study's
+DW-guarded:k/T; ROS ``feedback_burst_s``, in-process
+correction/feedback.py run_feedback_burst). The window and the figures are
+unchanged; with a burst shorter than the window its test pulses stop inside
+it on both sides, and the printout gives each side's burst end.
+
 ROS side: linac_sim (rate_hz 50, parameters ``profile`` and
 ``machine_overrides``) and ``dw_corrector --ros-args -p mode:=feedback`` as
 processes (resolved like ``ros2 run``, bench/dw_ros.py), on a private ROS
@@ -88,7 +99,8 @@ line: ``online_ros_agreement: <z of the time-averaged gamma eps_y>``.
 
     python bench/online_ros.py [--machine A] [--seed 1] [--final-energy 20e9 | --machine-full] [--site noisy]
                                [--seconds 180] [--every 10] [--averages 2] [--gain 0.3] [--runs 4] [--end-s 10]
-                               [--line-every 0 | --line-every 10 [--line-gain 0.5] [--golden-pulses 100]]
+                               [--line-every 0 | --line-every 10 [--line-gain 0.5] [--golden-pulses 100]
+                                                  [--window-reference zero|target] [--burst-s 0]]
 """
 from __future__ import annotations
 
@@ -199,8 +211,18 @@ def static_start(args):
 
 # ------------------------------------------------------------------ in-process
 def line_settings(args) -> dict:
-    """The whole-line orbit feedback's FeedbackSettings fields but the golden orbit ({} without it)."""
-    return dict(line_every=int(args.line_every), line_gain=float(args.line_gain)) if args.line_every > 0 else {}
+    """The whole-line orbit feedback's FeedbackSettings fields but the golden orbit ({} without it),
+    with the window steps' trajectory reference."""
+    if args.line_every <= 0:
+        return {}
+    return dict(line_every=int(args.line_every), line_gain=float(args.line_gain), window_reference=args.window_reference)
+
+
+def burst_pulses(args) -> int:
+    """The burst's machine pulses (0: no burst), as dw_corrector counts feedback_burst_s."""
+    from clic_vacc.correction.strategies import burst_pulses as of_seconds
+
+    return of_seconds(args.burst_s) if args.burst_s > 0 else 0
 
 
 def in_process(args, kicks, pattern_pulse: int, noise_seed: int | None, startup_offset: int = 0) -> dict:
@@ -210,7 +232,7 @@ def in_process(args, kicks, pattern_pulse: int, noise_seed: int | None, startup_
     the start-up first averages args.golden_pulses nominal pulses (the golden orbit), then measures
     the responses, in the ROS corrector's order."""
     from clic_vacc.control.in_process import InProcessMachine
-    from clic_vacc.correction.feedback import FeedbackSettings, run_feedback
+    from clic_vacc.correction.feedback import FeedbackSettings, run_feedback, run_feedback_burst
     from clic_vacc.correction.settings import CorrectionSettings
     from clic_vacc.engine.machine import Machine
     from clic_vacc.engine.test_pattern import is_nominal
@@ -249,14 +271,19 @@ def in_process(args, kicks, pattern_pulse: int, noise_seed: int | None, startup_
         line["golden"] = (np.asarray(g.x, float).copy(), np.asarray(g.y, float).copy())
         golden_pulses = (min(g.pulse_ids), max(g.pulse_ids))  # the pulse ids it averaged
     step_kicks = []
-    res = run_feedback(iface, CorrectionSettings(method="DW"),
-                       FeedbackSettings(every=args.every, averages=args.averages, gain=args.gain, max_pulses=n,
-                                        **line),
-                       progress=lambda e: step_kicks.append(np.concatenate([e["kicks_x"], e["kicks_y"]])))
+    fb = FeedbackSettings(every=args.every, averages=args.averages, gain=args.gain, max_pulses=n, **line)
+
+    def progress(e):
+        step_kicks.append(np.concatenate([e["kicks_x"], e["kicks_y"]]))
+    burst = burst_pulses(args)
+    if burst:  # as dw_corrector with feedback_burst_s
+        res = run_feedback_burst(iface, CorrectionSettings(method="DW"), fb, burst, progress=progress)
+    else:
+        res = run_feedback(iface, CorrectionSettings(method="DW"), fb, progress=progress)
     fig = window_figures(ids, nominal, eps, applied["on"], n, int(round(args.end_s * PULSE_RATE_HZ)))
     return dict(fig, pattern_pulse=applied["on"], steps=len(res.steps), response_pulses=res.response_pulses,
                 beam=res.beam, step_kicks=step_kicks, startup_offset=int(startup_offset), idle=applied["idle"],
-                line_steps=res.line_steps, golden_pulses=golden_pulses, wall_s=time.perf_counter() - t0)
+                line_steps=res.line_steps, golden_pulses=golden_pulses, burst=res.burst, wall_s=time.perf_counter() - t0)
 
 
 # ------------------------------------------------------------------ ROS
@@ -314,7 +341,10 @@ def _ros(args, kicks, workdir: Path, env: dict) -> dict:
 
     def on_progress(msg):
         doc = json.loads(msg.data)
-        if doc.get("mode") == "feedback":
+        if doc.get("event") == "burst_ended":  # feedback_burst_s: the window steps ended, the line feedback holds
+            with cond:
+                got["burst"] = doc
+        elif doc.get("mode") == "feedback":
             with cond:
                 got.setdefault("steps", {})[int(doc["step"])] = (np.concatenate([doc["kicks_x"], doc["kicks_y"]]),
                                                                  doc.get("beam"))
@@ -382,7 +412,8 @@ def _ros(args, kicks, workdir: Path, env: dict) -> dict:
                          feedback_gain=float(args.gain), timeout_s=30.0, linger_s=1.0)
         if args.line_every > 0:  # the whole-line golden-orbit feedback beside the window steps (DW-golden)
             dw_params.update(feedback_line_every=int(args.line_every), feedback_line_gain=float(args.line_gain),
-                             feedback_golden_pulses=int(args.golden_pulses))
+                             feedback_golden_pulses=int(args.golden_pulses),
+                             feedback_window_reference=args.window_reference, feedback_burst_s=float(args.burst_s))
         dw = subprocess.Popen(command("dw_corrector", dw_params),
                               env=env, cwd=workdir, stdout=dw_log, stderr=subprocess.STDOUT)
         t_dw = time.perf_counter()
@@ -402,8 +433,10 @@ def _ros(args, kicks, workdir: Path, env: dict) -> dict:
         out["summary"] = json.loads(got["summary"].data)
         offs = pattern_acks()[1:]
         out["pattern_off_pulse"] = int(offs[0]["effective_pulse"]) if offs else None
+        out["burst"] = got.get("burst")
         if out["pattern_off_pulse"] is not None and out["pattern_off_pulse"] < first + n:
-            print(f"  NOTE: the ROS pattern went off at pulse {out['pattern_off_pulse']}, inside the window")
+            print(f"  NOTE: the ROS pattern went off at pulse {out['pattern_off_pulse']}, inside the window"
+                  + (" (the burst's end, as asked)" if args.burst_s > 0 else ""))
         with cond:
             cond.wait_for(lambda: "machine_status" in got, timeout=5)
             out["machine_status"] = dict(got.get("machine_status", {}))
@@ -466,6 +499,12 @@ def parse_args(argv=None):
                     help=f"gain of the whole-line feedback (default {LINE_GAIN:g}, DW-golden's)")
     ap.add_argument("--golden-pulses", type=int, default=GOLDEN_PULSES,
                     help=f"nominal pulses averaged at start for the golden orbit (default {GOLDEN_PULSES}, the study's)")
+    ap.add_argument("--window-reference", choices=("zero", "target"), default="zero",
+                    help="with --line-every: the window steps' trajectory term toward zero (default, DW-golden) or "
+                         "toward the golden orbit as the earlier steps moved it (target, DW-guarded)")
+    ap.add_argument("--burst-s", type=float, default=0.0,
+                    help="with --line-every: 0 (default, off), or machine time [s] of window steps, then the line "
+                         "feedback alone holding the orbit they left, the pattern off (DW-guarded:k/T)")
     ap.add_argument("--out", default=str(REPO / "out" / "bench" / "online_ros"))
     args = ap.parse_args(argv)
     if args.machine_full:
@@ -480,6 +519,12 @@ def parse_args(argv=None):
         ap.error("--line-gain must be in (0, 1]")
     if args.line_every > 0 and args.golden_pulses < 1:
         ap.error("--golden-pulses must be >= 1")
+    if args.window_reference != "zero" and args.line_every <= 0:
+        ap.error("--window-reference target steers toward the line feedback's golden orbit: it needs --line-every")
+    if not math.isfinite(args.burst_s) or args.burst_s < 0:
+        ap.error("--burst-s must be 0 (off) or a finite machine time > 0 s")
+    if args.burst_s > 0 and args.line_every <= 0:
+        ap.error("--burst-s needs --line-every (the line feedback holds the orbit after the burst)")
     if args.gain is None:
         args.gain = DW_GOLDEN_GAIN if args.line_every > 0 else 0.3
     return args
@@ -497,7 +542,9 @@ def main() -> int:
     print(f"machine {args.machine} seed {args.seed}, profile {profile}, overrides {over or 'none'}; "
           f"DW feedback: a test pulse every {args.every}, {args.averages} cycles per step, gain {args.gain}; "
           + (f"whole-line golden-orbit feedback every {args.line_every} pulses, gain {args.line_gain}, golden orbit "
-             f"of {args.golden_pulses} nominal pulses at start; " if args.line_every > 0 else "")
+             f"of {args.golden_pulses} nominal pulses at start, window steps toward {args.window_reference}"
+             + (f", a burst of {args.burst_s:g} s of window steps, then the line feedback alone" if args.burst_s > 0
+                else "") + "; " if args.line_every > 0 else "")
           + f"window {args.seconds:g} s = {n} pulses at {PULSE_RATE_HZ:g} Hz, end figure over the last {args.end_s:g} s")
     kx, ky, e_static, p_static, t_static = static_start(args)
     print(f"start: the static twin DW-corrected in-process, {p_static} pulses, {t_static:.1f} s: "
@@ -515,7 +562,14 @@ def main() -> int:
     print(f"ROS dw_corrector: exit {r['dw_exit']} (status {s.get('status')}), {len(r['step_kicks'])} feedback steps, "
           f"{s.get('pulses_used')} pulses used, {s.get('pulses_elapsed')} elapsed, {s.get('pulses_discarded')} "
           f"discarded, {s.get('pulses_missed')} missed"
-          + (f", {s.get('line_steps')} whole-line steps" if args.line_every > 0 else ""))
+          + (f", {s.get('line_steps')} whole-line steps" if args.line_every > 0 else "")
+          + (f", window reference {s.get('window_reference')}" if args.line_every > 0 else ""))
+    if args.burst_s > 0:
+        b = r.get("burst")
+        print("ROS burst: " + ("no burst_ended message received (stopped before its end?)" if b is None else
+                               f"ended after {b['machine_pulses']} machine pulses of window steps ({b['steps']} steps, "
+                               f"{b['line_steps']} line steps), pattern off at pulse {r['pattern_off_pulse']}; "
+                               f"summary burst {s.get('burst')}"))
     ms = r["machine_status"]
     print(f"ROS beam account (linac_sim /diagnostics, its whole life): delivered {ms.get('pulses_delivered')}, "
           f"test pattern {ms.get('pulses_test_pattern')}, other tests {ms.get('pulses_other_test')}, test fraction "
@@ -541,6 +595,10 @@ def main() -> int:
         if args.line_every > 0:
             print(f"  its whole-line feedback: {f['line_steps']} steps; golden orbit from pulses "
                   f"{f['golden_pulses'][0]}..{f['golden_pulses'][1]}")
+        if f["burst"] is not None:
+            b = f["burst"]
+            print(f"  its burst: {'ended' if b['ended'] else 'did not end'} after {b['machine_pulses']} machine pulses "
+                  f"of window steps ({b['steps']} steps, {b['line_steps']} line steps)")
         if f["pattern_pulse"] != r["pattern_pulse"]:
             print(f"  NOTE: its pattern came at pulse {f['pattern_pulse']}, not the ROS machine's "
                   f"{r['pattern_pulse']}: the windows cover different pulses")

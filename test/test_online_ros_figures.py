@@ -74,15 +74,28 @@ def test_line_every_runs_dw_golden_line_feedback(bench):
 
     a = bench.parse_args(["--line-every", "10"])
     assert (a.gain, a.line_gain, a.golden_pulses) == (DW_GOLDEN_GAIN, LINE_GAIN, GOLDEN_PULSES)
-    assert bench.line_settings(a) == dict(line_every=10, line_gain=LINE_GAIN)
+    assert bench.line_settings(a) == dict(line_every=10, line_gain=LINE_GAIN, window_reference="zero")
+    assert (a.window_reference, a.burst_s, bench.burst_pulses(a)) == ("zero", 0.0, 0)  # DW-golden, no burst
     a = bench.parse_args(["--line-every", "5", "--gain", "0.2", "--line-gain", "0.3", "--golden-pulses", "20"])
-    assert (a.gain, bench.line_settings(a), a.golden_pulses) == (0.2, dict(line_every=5, line_gain=0.3), 20)
+    assert (a.gain, bench.line_settings(a), a.golden_pulses) == (0.2, dict(line_every=5, line_gain=0.3,
+                                                                            window_reference="zero"), 20)
+
+
+def test_window_reference_and_burst_run_dw_guarded_and_its_bursts(bench):
+    a = bench.parse_args(["--line-every", "10", "--window-reference", "target", "--burst-s", "4"])
+    assert bench.line_settings(a)["window_reference"] == "target"
+    assert bench.burst_pulses(a) == 200  # 4 s at 50 Hz, as dw_corrector's feedback_burst_s
 
 
 @pytest.mark.parametrize("argv, what", [(["--line-every", "1"], "--line-every"), (["--line-every", "-2"], "--line-every"),
                                         (["--line-every", "10", "--line-gain", "0"], "--line-gain"),
                                         (["--line-every", "10", "--golden-pulses", "0"], "--golden-pulses"),
-                                        (["--runs", "1"], "--runs")])
+                                        (["--runs", "1"], "--runs"),
+                                        (["--window-reference", "target"], "--window-reference"),
+                                        (["--line-every", "10", "--window-reference", "golden"], "--window-reference"),
+                                        (["--burst-s", "30"], "--burst-s"),
+                                        (["--line-every", "10", "--burst-s", "-1"], "--burst-s"),
+                                        (["--line-every", "10", "--burst-s", "nan"], "--burst-s")])
 def test_bad_arguments_are_refused(bench, argv, what, capsys):
     with pytest.raises(SystemExit) as exc:
         bench.parse_args(argv)
