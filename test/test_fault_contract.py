@@ -17,7 +17,9 @@ a short linac (machine A to 20 GeV), plus the ROS-free pieces it rests on.
 * start-up slots are not missed pulses (missed_pulses 0 after a clean start at 50 Hz);
 * dw_corrector mode:=feedback keeps the contract: a foreign change exits 5, the machine
   lost 4, a machine that goes on running but pulses too rarely (its rate lowered at run
-  time) 3, each with the test pattern switched off and the last step's kicks put back.
+  time) 3, each with the test pattern switched off and the last step's kicks put back;
+  with feedback_burst_s the pattern goes off at the burst's end, no test pulse follows,
+  the line feedback holds on, and a SIGINT puts the machine back.
 """
 from __future__ import annotations
 
