@@ -89,6 +89,19 @@ and the last line stay those of the BPM-noise runs, as defined first. Also
 printed: the rms kick difference to the twin after the first and the last
 feedback step (ROS, a BPM-noise run, a timing run) [rad].
 
+A third reference, a diagnosis added after the DW-guarded runs (ROS 9-11 spreads below): the
+ROS run's own timing replayed in-process. The bench records the machine's acknowledgements of
+the ROS corrector's requests (each with the pulse it took effect at) and the pulse the corrector
+connected at (its log; the golden orbit's first pulse); an in-process run then pulses under the
+old state until each request's recorded pulse, as the ROS machine pulsed while the request
+travelled (ros_timed_class), so its start-up and every feedback step read the pulses the ROS
+corrector read. The *replay twin* (the ROS machine's noise stream) checks the ROS path: with the
+same pulses and the same draws it must give the ROS run's kicks at every step bit for bit (printed:
+the largest kick difference and the first step that differs; a difference is a defect of one
+side). The *replay runs* (BPM-noise seeds 1001, ..., as the first reference's) give the spread of
+the same timing; z against them is labelled "diagnosis" too. The ROS record is written to the
+run's directory (ros_run.json: kicks and connect pulse, acknowledgements, step kicks).
+
 Printed: the static start, each run's figures, beam account (the machine's
 whole life: the start-up response pulses count as other tests) and the
 window's test fraction (1 / every on both sides by construction), the
@@ -108,6 +121,7 @@ import dataclasses
 import json
 import math
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -225,12 +239,108 @@ def burst_pulses(args) -> int:
     return of_seconds(args.burst_s) if args.burst_s > 0 else 0
 
 
-def in_process(args, kicks, pattern_pulse: int, noise_seed: int | None, startup_offset: int = 0) -> dict:
+def ros_timing(record: dict) -> dict:
+    """The ROS run's timing for a replay in-process (RosTimed): the pulse the start kicks took effect at
+    (kicks_pulse), the ROS corrector's connect pulse (its golden orbit's first pulse: connect_pulse), and
+    its accepted requests in order [(request kind, effective pulse)] (record["requests"]: the machine's
+    acknowledgements; those before the connection, the bench's own start kicks, left out)."""
+    from clic_vacc.control.requests import REQUESTS
+
+    kinds = []
+    for a in record["requests"]:
+        if not a["accepted"] or int(a["effective_pulse"]) <= int(record["connect_pulse"]):
+            continue
+        kind = next((k for k, r in REQUESTS.items() if a["topic"].endswith(r.topic)), None)
+        if kind is None:
+            raise ValueError(f"ros_timing: an acknowledgement on {a['topic']!r}, not a request topic")
+        kinds.append((kind, int(a["effective_pulse"])))
+    return dict(kicks_pulse=int(record["kicks_pulse"]), connect_pulse=int(record["connect_pulse"]), requests=kinds)
+
+
+def ros_timed_class():
+    """RosTimed(machine, timing): an InProcessMachine that applies each request at the pulse the ROS
+    machine applied the ROS corrector's same request (timing: ros_timing), pulsing the machine under
+    the old state until then, as the ROS machine pulsed while the request travelled. It takes the
+    recorded requests in order, as RosMachine sends them (those of one call in any order: their
+    topics are acknowledged apart): a corrector change is one named setpoint (full x and y arrays
+    when no entry differs from the kicks), a condition change one request per setting that changes
+    (none if none does), a test pattern one. Once the record ends or its next request is of another kind (the ROS
+    corrector stopped there), requests apply at once, as InProcessMachine's. A request whose recorded
+    pulse has passed raises RuntimeError (the replay parted from the ROS run)."""
+    from clic_vacc.control import requests as rq
+    from clic_vacc.control.in_process import InProcessMachine
+
+    class RosTimed(InProcessMachine):
+        def __init__(self, machine, timing):
+            super().__init__(machine)
+            self.recorded = list(timing["requests"])
+            self.replayed = 0  # requests applied at their recorded pulse
+            self.idled = 0  # pulses pulsed while a request travelled (recorded pulse > the next pulse)
+            self.unreplayed = 0  # recorded requests left when the record ended (the ROS corrector's stop, ...)
+
+        def idle_to(self, pulse: int, what: str) -> None:
+            """Pulse (under the current state) until `pulse` is the next one."""
+            c = self.control
+            if c.frozen + 1 > pulse:
+                raise RuntimeError(f"replay: {what} at pulse {pulse} on the ROS machine, but pulse {c.frozen + 1} "
+                                   f"is next in-process: the replay parted from the ROS run")
+            while c.frozen + 1 < pulse:
+                c.pulse()
+                self.idled += 1
+
+        def _at_recorded(self, kinds: list[str], what: str) -> None:
+            head = self.recorded[:len(kinds)]
+            if not kinds or len(head) < len(kinds) or sorted(kinds) != sorted(h[0] for h in head):
+                self.unreplayed += len(self.recorded)
+                self.recorded = []  # the record ends here: from now on at once
+                return
+            del self.recorded[:len(kinds)]
+            pulses = {h[1] for h in head}
+            if len(pulses) != 1:
+                raise RuntimeError(f"replay: the {what} requests took effect at pulses {sorted(pulses)} on the ROS "
+                                   f"machine, one pulse in-process")
+            self.idle_to(pulses.pop(), what)
+            self.replayed += 1
+
+        def set_correctors(self, x=None, y=None):
+            now = self.correctors()
+            want = [(k, v, n) for k, v, n in ((rq.KICKS_X, x, now[0]), (rq.KICKS_Y, y, now[1])) if v is not None]
+            differs = any(np.any(np.asarray(v, dtype=float) != n) for _, v, n in want)
+            self._at_recorded([rq.NAMED] if differs else [k for k, _, _ in want], "corrector")
+            super().set_correctors(x=x, y=y)
+
+        def set_condition(self, bunch_population=None, energy_offset=None, quad_scaling=None,
+                          energy_offset_mode=None):
+            t = self.state()
+            kinds = []  # in RosMachine.set_condition's order
+            if bunch_population is not None and float(bunch_population) != t.bunch_population:
+                kinds.append(rq.POPULATION)
+            if energy_offset is not None and (energy_offset_mode or "injection") != t.energy_offset_mode:
+                kinds.append(rq.ENERGY_MODE)
+            if energy_offset is not None and float(energy_offset) != t.energy_offset:
+                kinds.append(rq.ENERGY_OFFSET)
+            if quad_scaling is not None and tuple(map(float, quad_scaling)) != (t.quad_scale_f, t.quad_scale_d):
+                kinds.append(rq.QUAD_SCALING)
+            if kinds:  # RosMachine sends nothing for the state it runs in
+                self._at_recorded(kinds, "condition")
+            super().set_condition(bunch_population, energy_offset, quad_scaling, energy_offset_mode)
+
+        def set_test_pattern(self, pattern):
+            self._at_recorded([rq.TEST_PATTERN], "test pattern")
+            super().set_test_pattern(pattern)
+
+    return RosTimed
+
+
+def in_process(args, kicks, pattern_pulse: int, noise_seed: int | None, startup_offset: int = 0,
+               timing: dict | None = None) -> dict:
     """One in-process feedback run; the pattern is applied at pulse `pattern_pulse` (idle nominal pulses
     under the start kicks before it, if the start-up took fewer pulses). startup_offset: idle pulses
     before the start-up (so it reads other pulses, as the ROS corrector does). With args.line_every
     the start-up first averages args.golden_pulses nominal pulses (the golden orbit), then measures
-    the responses, in the ROS corrector's order."""
+    the responses, in the ROS corrector's order. timing (ros_timing of a ROS run; startup_offset 0): the
+    replay, every request applied at the pulse the ROS machine applied it (ros_timed_class), the start
+    kicks at the ROS run's kicks pulse and the golden orbit from its connect pulse."""
     from clic_vacc.control.in_process import InProcessMachine
     from clic_vacc.correction.feedback import FeedbackSettings, run_feedback, run_feedback_burst
     from clic_vacc.correction.settings import CorrectionSettings
@@ -250,7 +360,9 @@ def in_process(args, kicks, pattern_pulse: int, noise_seed: int | None, startup_
     m.watchers.append(watch)
     applied = {}
 
-    class Aligned(InProcessMachine):
+    base = InProcessMachine if timing is None else ros_timed_class()
+
+    class Aligned(base):
         def set_test_pattern(self, pattern):
             if pattern.active and "on" not in applied:
                 applied["idle"] = max(0, pattern_pulse - self.control.frozen - 1)
@@ -259,8 +371,16 @@ def in_process(args, kicks, pattern_pulse: int, noise_seed: int | None, startup_
                 applied["on"] = self.control.next_effective()
             super().set_test_pattern(pattern)
 
-    iface = Aligned(m)
-    iface.set_correctors(*kicks)
+    if timing is None:
+        iface = Aligned(m)
+        iface.set_correctors(*kicks)
+    else:
+        if startup_offset:
+            raise ValueError("in_process: a replay of the ROS timing has its own start-up (startup_offset 0)")
+        iface = Aligned(m, timing)
+        iface.idle_to(timing["kicks_pulse"], "the start kicks")
+        InProcessMachine.set_correctors(iface, *kicks)  # the bench's own setpoints, not in the corrector's record
+        iface.idle_to(timing["connect_pulse"], "the connection")
     for _ in range(int(startup_offset)):
         iface.control.pulse()
     n = int(round(args.seconds * PULSE_RATE_HZ))
@@ -283,7 +403,9 @@ def in_process(args, kicks, pattern_pulse: int, noise_seed: int | None, startup_
     fig = window_figures(ids, nominal, eps, applied["on"], n, int(round(args.end_s * PULSE_RATE_HZ)))
     return dict(fig, pattern_pulse=applied["on"], steps=len(res.steps), response_pulses=res.response_pulses,
                 beam=res.beam, step_kicks=step_kicks, startup_offset=int(startup_offset), idle=applied["idle"],
-                line_steps=res.line_steps, golden_pulses=golden_pulses, burst=res.burst, wall_s=time.perf_counter() - t0)
+                line_steps=res.line_steps, golden_pulses=golden_pulses, burst=res.burst, wall_s=time.perf_counter() - t0,
+                replayed=None if timing is None else dict(requests=iface.replayed, idled=iface.idled,
+                                                          left=iface.unreplayed + len(iface.recorded)))
 
 
 # ------------------------------------------------------------------ ROS
@@ -447,6 +569,7 @@ def _ros(args, kicks, workdir: Path, env: dict) -> dict:
             out["step_kicks"] = [steps[k][0] for k in sorted(steps)]
             out["step_beam"] = steps[max(steps)][1] if steps else None
             out["steps_missing"] = (max(steps) + 1 - len(steps)) if steps else 0
+            out["requests"] = [dict(a) for a in got["acks"][n_acks:]]  # the corrector's, with their effective pulses
     finally:
         for p in (dw, sim):
             if p is not None:
@@ -458,6 +581,13 @@ def _ros(args, kicks, workdir: Path, env: dict) -> dict:
         node.destroy_node()
         rclpy.try_shutdown(context=ctx)
     out["workdir"] = workdir
+    # the pulse RosMachine connected at (its log line): the golden orbit's first pulse, for the replay
+    found = re.search(r"connected to the machine .* at pulse (\d+)", (workdir / "dw_corrector.log").read_text())
+    out["connect_pulse"] = int(found.group(1)) if found else None
+    with open(workdir / "ros_run.json", "w") as f:  # what a replay needs, and the steps to compare with
+        json.dump(dict(kicks_pulse=int(out["kicks_pulse"]), connect_pulse=out["connect_pulse"],
+                       pattern_pulse=first, requests=out["requests"],
+                       step_kicks=[np.asarray(k).tolist() for k in out["step_kicks"]]), f)
     return out
 
 
@@ -618,6 +748,24 @@ def main() -> int:
         timing_runs.append(in_process(args, (kx, ky), r["pattern_pulse"], TIMING_SEED_BASE + i, startup_offset=k))
         show(f"noise seed {TIMING_SEED_BASE + i}, start-up {k} pulses later", timing_runs[-1])
 
+    # the third reference (a diagnosis added after the DW-guarded runs): the ROS run's own timing replayed
+    # in-process (ros_timed_class): its start-up pulses and every request at the pulse it took effect at
+    replay_twin, replay_runs = None, []
+    if r["connect_pulse"] is not None:
+        timing = ros_timing(r)
+        replay_twin = in_process(args, (kx, ky), r["pattern_pulse"], None, timing=timing)
+        show("replay twin (the ROS machine's noise stream, the ROS run's timing)", replay_twin)
+        for i in range(args.runs):
+            replay_runs.append(in_process(args, (kx, ky), r["pattern_pulse"], NOISE_SEED_BASE + i, timing=timing))
+            show(f"noise seed {NOISE_SEED_BASE + i}, the ROS run's timing", replay_runs[-1])
+        rp = replay_twin["replayed"]
+        print(f"replay: {rp['requests']} of the ROS corrector's {len(timing['requests'])} requests applied at their "
+              f"ROS pulses ({rp['left']} not replayed: from where the in-process run's requests part from the record, "
+              f"the ROS corrector's stop or the in-process run's end), {rp['idled']} pulses idled while "
+              f"they travelled, the golden orbit from pulse {timing['connect_pulse']} (ROS connected there)")
+    else:
+        print("replay: no connect pulse in dw_corrector.log: no replay of the ROS timing")
+
     def kick_rms(a, b, step):
         if step >= min(len(a), len(b)):
             return math.nan
@@ -641,6 +789,17 @@ def main() -> int:
                   f"{(fr[key] - twin[key]) / spread:+.2f} spreads")
         return z
 
+    if replay_twin is not None:
+        common = min(len(r["step_kicks"]), replay_twin["steps"])
+        diffs = [float(np.max(np.abs(np.asarray(r["step_kicks"][i]) - replay_twin["step_kicks"][i])))
+                 for i in range(common)]
+        parted = next((i for i, d in enumerate(diffs) if d > 0.0), None)
+        print(f"replay twin against ROS: {common} common feedback steps, largest kick difference "
+              f"{max(diffs, default=math.nan):.3e} rad ("
+              + ("every step's kicks bit-identical" if parted is None else f"first different at step {parted + 1}")
+              + f"); figures ROS - replay twin: mean {_e(fr['mean'] - replay_twin['mean'])}, end "
+              f"{_e(fr['end'] - replay_twin['end'])} m rad")
+
     verdicts = compare(noise_runs, "noise: BPM-noise seeds")
     ok = all(abs(z) <= Z_AGREE for z in verdicts.values())
     print(("verdict: ROS agrees with the in-process runs within the noise" if ok else
@@ -654,6 +813,11 @@ def main() -> int:
               + f" |z| <= {Z_AGREE:g} (" + ", ".join(f"{k} {z:+.2f}" for k, z in zt.items()) + ")")
     else:
         print("diagnosis: no start-up timing runs (the in-process start-up took as many pulses as the ROS one)")
+    if replay_runs:
+        zr = compare(replay_runs, "diagnosis: BPM-noise seeds, the ROS run's timing replayed")
+        print("diagnosis: against runs with the ROS run's own timing, ROS is "
+              + ("within" if all(abs(z) <= Z_AGREE for z in zr.values()) else "NOT within")
+              + f" |z| <= {Z_AGREE:g} (" + ", ".join(f"{k} {z:+.2f}" for k, z in zr.items()) + ")")
     print(f"online_ros_agreement: {verdicts['mean']:+.2f}")
     return 0
 

@@ -101,3 +101,58 @@ def test_bad_arguments_are_refused(bench, argv, what, capsys):
         bench.parse_args(argv)
     assert exc.value.code == 2
     assert what in capsys.readouterr().err
+
+
+def _ack(topic, effective, accepted=True):
+    return dict(topic=topic, accepted=accepted, effective_pulse=effective)
+
+
+def test_ros_timing_is_the_correctors_accepted_requests_in_order(bench):
+    from clic_vacc.control import requests as rq
+
+    record = dict(kicks_pulse=3, connect_pulse=10, requests=[
+        _ack("/clic/corrector/setpoint_x", 3), _ack("/clic/corrector/setpoint_y", 3),  # the bench's start kicks
+        _ack("/clic/corrector/setpoint_named", 120), _ack("/clic/corrector/setpoint_named", 121, accepted=False),
+        _ack("/clic/beam/energy_offset", 130), _ack("/clic/beam/bunch_population", 130),
+        _ack("/clic/beam/test_pattern", 140)])
+    t = bench.ros_timing(record)
+    assert (t["kicks_pulse"], t["connect_pulse"]) == (3, 10)
+    assert t["requests"] == [(rq.NAMED, 120), (rq.ENERGY_OFFSET, 130), (rq.POPULATION, 130), (rq.TEST_PATTERN, 140)]
+    with pytest.raises(ValueError, match="not a request topic"):
+        bench.ros_timing(dict(record, requests=[_ack("/clic/bpm/y", 20)]))
+
+
+@pytest.fixture(scope="module")
+def short_machine(bench):
+    from clic_vacc.engine.machine import Machine
+
+    return lambda: Machine(bench.config_of(bench.parse_args([])), seed=1)
+
+
+def test_ros_timed_machine_applies_each_request_at_its_recorded_pulse(bench, short_machine):
+    from clic_vacc.control import requests as rq
+
+    m = short_machine()
+    iface = bench.ros_timed_class()(m, dict(requests=[(rq.NAMED, 7), (rq.POPULATION, 12), (rq.TEST_PATTERN, 40)]))
+    kx, ky = (np.asarray(v, dtype=float) for v in iface.correctors())
+    iface.set_correctors(x=kx + 1e-6, y=ky)
+    a = iface.acquire(2)
+    assert a.pulse_ids == [7, 8]  # pulses 1..6 went by under the old kicks, as while the request travelled
+    np.testing.assert_array_equal(iface.correctors()[0], kx + 1e-6)
+    iface.set_condition(bunch_population=0.9 * m.cfg.bunch_population)
+    assert iface.acquire(1).pulse_ids == [12]
+    iface.set_condition(bunch_population=0.9 * m.cfg.bunch_population)  # unchanged: no request (none recorded)
+    assert (iface.replayed, iface.idled, iface.recorded) == (2, 9, [(rq.TEST_PATTERN, 40)])
+    iface.set_correctors(x=kx, y=ky)  # the record's next request is another kind: the record ends, at once
+    assert iface.acquire(1).pulse_ids == [13]
+    assert (iface.replayed, iface.recorded, iface.unreplayed) == (2, [], 1)
+
+
+def test_ros_timed_machine_refuses_a_pulse_that_has_passed(bench, short_machine):
+    from clic_vacc.control import requests as rq
+
+    iface = bench.ros_timed_class()(short_machine(), dict(requests=[(rq.NAMED, 2)]))
+    iface.acquire(3)
+    kx, ky = iface.correctors()
+    with pytest.raises(RuntimeError, match="parted"):
+        iface.set_correctors(x=np.asarray(kx) + 1e-6, y=ky)
