@@ -278,15 +278,16 @@ def ros_timed_class():
             self.idled = 0  # pulses pulsed while a request travelled (recorded pulse > the next pulse)
             self.unreplayed = 0  # recorded requests left when the record ended (the ROS corrector's stop, ...)
 
-        def idle_to(self, pulse: int, what: str) -> None:
-            """Pulse (under the current state) until `pulse` is the next one."""
+        def idle_to(self, pulse: int, what: str, travelling: bool = False) -> None:
+            """Pulse (under the current state) until `pulse` is the next one (travelling: while a request
+            travelled, counted in idled)."""
             c = self.control
             if c.frozen + 1 > pulse:
                 raise RuntimeError(f"replay: {what} at pulse {pulse} on the ROS machine, but pulse {c.frozen + 1} "
                                    f"is next in-process: the replay parted from the ROS run")
             while c.frozen + 1 < pulse:
                 c.pulse()
-                self.idled += 1
+                self.idled += int(travelling)
 
         def _at_recorded(self, kinds: list[str], what: str) -> None:
             head = self.recorded[:len(kinds)]
@@ -299,7 +300,7 @@ def ros_timed_class():
             if len(pulses) != 1:
                 raise RuntimeError(f"replay: the {what} requests took effect at pulses {sorted(pulses)} on the ROS "
                                    f"machine, one pulse in-process")
-            self.idle_to(pulses.pop(), what)
+            self.idle_to(pulses.pop(), what, travelling=True)
             self.replayed += 1
 
         def set_correctors(self, x=None, y=None):
@@ -364,6 +365,11 @@ def in_process(args, kicks, pattern_pulse: int, noise_seed: int | None, startup_
 
     class Aligned(base):
         def set_test_pattern(self, pattern):
+            if pattern.active and "on" not in applied and timing is not None:
+                applied["idle"] = max(0, pattern_pulse - self.control.frozen - 1)
+                super().set_test_pattern(pattern)  # a replay idles to the pattern's recorded pulse itself
+                applied["on"], applied["idled_startup"] = self.control.frozen + 1, self.idled
+                return
             if pattern.active and "on" not in applied:
                 applied["idle"] = max(0, pattern_pulse - self.control.frozen - 1)
                 while self.control.frozen + 1 < pattern_pulse:  # idle to the ROS machine's pattern pulse
@@ -405,6 +411,7 @@ def in_process(args, kicks, pattern_pulse: int, noise_seed: int | None, startup_
                 beam=res.beam, step_kicks=step_kicks, startup_offset=int(startup_offset), idle=applied["idle"],
                 line_steps=res.line_steps, golden_pulses=golden_pulses, burst=res.burst, wall_s=time.perf_counter() - t0,
                 replayed=None if timing is None else dict(requests=iface.replayed, idled=iface.idled,
+                                                          idled_startup=applied["idled_startup"],
                                                           left=iface.unreplayed + len(iface.recorded)))
 
 
@@ -761,8 +768,9 @@ def main() -> int:
         rp = replay_twin["replayed"]
         print(f"replay: {rp['requests']} of the ROS corrector's {len(timing['requests'])} requests applied at their "
               f"ROS pulses ({rp['left']} not replayed: from where the in-process run's requests part from the record, "
-              f"the ROS corrector's stop or the in-process run's end), {rp['idled']} pulses idled while "
-              f"they travelled, the golden orbit from pulse {timing['connect_pulse']} (ROS connected there)")
+              f"the ROS corrector's stop or the in-process run's end), {rp['idled']} pulses went by while "
+              f"they travelled ({rp['idled_startup']} of them in the start-up), the golden orbit from pulse "
+              f"{timing['connect_pulse']} (ROS connected there)")
     else:
         print("replay: no connect pulse in dw_corrector.log: no replay of the ROS timing")
 
