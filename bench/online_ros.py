@@ -274,7 +274,7 @@ def ros_timed_class():
         def __init__(self, machine, timing):
             super().__init__(machine)
             self.recorded = list(timing["requests"])
-            self.replayed = 0  # requests applied at their recorded pulse
+            self.replayed = 0  # recorded requests applied at their recorded pulse
             self.idled = 0  # pulses pulsed while a request travelled (recorded pulse > the next pulse)
             self.unreplayed = 0  # recorded requests left when the record ended (the ROS corrector's stop, ...)
 
@@ -301,7 +301,7 @@ def ros_timed_class():
                 raise RuntimeError(f"replay: the {what} requests took effect at pulses {sorted(pulses)} on the ROS "
                                    f"machine, one pulse in-process")
             self.idle_to(pulses.pop(), what, travelling=True)
-            self.replayed += 1
+            self.replayed += len(kinds)
 
         def set_correctors(self, x=None, y=None):
             now = self.correctors()

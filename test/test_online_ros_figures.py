@@ -133,7 +133,8 @@ def test_ros_timed_machine_applies_each_request_at_its_recorded_pulse(bench, sho
     from clic_vacc.control import requests as rq
 
     m = short_machine()
-    iface = bench.ros_timed_class()(m, dict(requests=[(rq.NAMED, 7), (rq.POPULATION, 12), (rq.TEST_PATTERN, 40)]))
+    iface = bench.ros_timed_class()(m, dict(requests=[(rq.NAMED, 7), (rq.POPULATION, 12), (rq.ENERGY_OFFSET, 20),
+                                                      (rq.POPULATION, 20), (rq.TEST_PATTERN, 40)]))
     kx, ky = (np.asarray(v, dtype=float) for v in iface.correctors())
     iface.set_correctors(x=kx + 1e-6, y=ky)
     a = iface.acquire(2)
@@ -142,10 +143,14 @@ def test_ros_timed_machine_applies_each_request_at_its_recorded_pulse(bench, sho
     iface.set_condition(bunch_population=0.9 * m.cfg.bunch_population)
     assert iface.acquire(1).pulse_ids == [12]
     iface.set_condition(bunch_population=0.9 * m.cfg.bunch_population)  # unchanged: no request (none recorded)
-    assert (iface.replayed, iface.idled, iface.recorded) == (2, 9, [(rq.TEST_PATTERN, 40)])
+    assert (iface.replayed, iface.idled) == (2, 9)
+    # two settings, two requests (acknowledged in any order), one pulse
+    iface.set_condition(bunch_population=m.cfg.bunch_population, energy_offset=0.001)
+    assert iface.acquire(1).pulse_ids == [20]
+    assert (iface.replayed, iface.idled, iface.recorded) == (4, 16, [(rq.TEST_PATTERN, 40)])
     iface.set_correctors(x=kx, y=ky)  # the record's next request is another kind: the record ends, at once
-    assert iface.acquire(1).pulse_ids == [13]
-    assert (iface.replayed, iface.recorded, iface.unreplayed) == (2, [], 1)
+    assert iface.acquire(1).pulse_ids == [21]
+    assert (iface.replayed, iface.recorded, iface.unreplayed) == (4, [], 1)
 
 
 def test_ros_timed_machine_refuses_a_pulse_that_has_passed(bench, short_machine):
