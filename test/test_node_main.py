@@ -93,6 +93,7 @@ def test_dw_corrector_heartbeat_logs_counts_and_the_missed_pulse_rate(monkeypatc
     monkeypatch.setattr(dw, "HEARTBEAT_S", 0.2)
     c = dw.DwCorrector.__new__(dw.DwCorrector)  # no ROS: only the logging parts
     c.node, c.windows, c.n_windows, c._last_log = node, [], 4, time.monotonic()
+    c.burst_end, c.line_steps = None, 0  # as __init__ sets them (a feedback burst not ended)
     c.iface = SimpleNamespace(pulses_used=lambda: 120, pulses_elapsed=lambda: 300, discarded=0,
                               missed=lambda: (15, 0.05))
     done = threading.Event()
@@ -100,12 +101,19 @@ def test_dw_corrector_heartbeat_logs_counts_and_the_missed_pulse_rate(monkeypatc
     t.start()
     try:
         ros_helpers.wait_until(lambda: len(lines) >= 2, 10, "two heartbeat lines")
+        # after a feedback burst's end (feedback_burst_s) the line says the orbit is held, not a window
+        c.line_steps, c.burst_end = 12, dict(ended=True)
+        held = ros_helpers.wait_until(lambda: [ln for ln in lines if ln.startswith("holding")], 10,
+                                      "a heartbeat line after the burst")
     finally:
         done.set()
     t.join(2.0)
+    assert not t.is_alive()
     assert len(lines) >= 2, lines
     assert lines[0] == ("working on window 1/4: 120 pulses used, 300 elapsed, 0 discarded, "
                         "15 missed (5.00 % missed-pulse rate)")
+    assert held[0] == ("holding the golden orbit (12 line steps; the burst ended): 120 pulses used, 300 elapsed, "
+                       "0 discarded, 15 missed (5.00 % missed-pulse rate)"), held
 
 
 def test_nodes_run_with_one_thread_per_native_pool():
