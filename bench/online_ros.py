@@ -234,7 +234,7 @@ def line_settings(args) -> dict:
 
 def burst_pulses(args) -> int:
     """The burst's machine pulses (0: no burst), as dw_corrector counts feedback_burst_s."""
-    from clic_vacc.correction.strategies import burst_pulses as of_seconds
+    from clic_vacc.correction.strategies import machine_pulses as of_seconds
 
     return of_seconds(args.burst_s) if args.burst_s > 0 else 0
 

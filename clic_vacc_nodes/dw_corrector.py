@@ -213,7 +213,7 @@ def feedback_settings(opts: dict, settings, golden=None):
 
 def burst_pulses(opts: dict) -> int:
     """The burst's machine pulses of the node's feedback_burst_s (0: no burst): pulse n at n / 50 s."""
-    from clic_vacc.correction.strategies import burst_pulses as of_seconds
+    from clic_vacc.correction.strategies import machine_pulses as of_seconds
 
     burst = float(opts.get("feedback_burst_s", 0.0))
     return of_seconds(burst) if burst > 0 else 0

@@ -202,8 +202,7 @@ def run_feedback_burst(iface: MachineInterface, settings: CorrectionSettings, fb
     cache: dict = {}
 
     def responses(it, conds):  # the start-up's, measured once, kept for the hold
-        got = fb.responses_from(it, conds) if callable(fb.responses_from) else \
-            measure_responses(it, dataclasses.replace(settings, response=fb.responses_from), conds)
+        got = _responses(it, settings, fb, conds)
         cache.update(got)
         return got
 
@@ -239,6 +238,13 @@ def run_feedback_burst(iface: MachineInterface, settings: CorrectionSettings, fb
     return res
 
 
+def _responses(iface, settings, fb, conds) -> dict:
+    """The responses of `conds` as fb.responses_from says: its function, or measured on the machine."""
+    if callable(fb.responses_from):
+        return fb.responses_from(iface, conds)
+    return measure_responses(iface, dataclasses.replace(settings, response=fb.responses_from), conds)
+
+
 def _run(iface, settings, fb, stop, progress, applied=None, burst_pulses=None, marks=None) -> FeedbackResult:
     lay = iface.layout
     terms = test_beams(settings, lay.bpm_resolution)
@@ -253,10 +259,7 @@ def _run(iface, settings, fb, stop, progress, applied=None, burst_pulses=None, m
         raise ValueError(f"feedback: line_every must be >= 2 pulses beside the test beams of {settings.method!r}")
     conds = [NOMINAL] + [c for c, _ in terms]
     p0 = iface.pulses_used()
-    if callable(fb.responses_from):
-        resp = fb.responses_from(iface, conds)
-    else:
-        resp = measure_responses(iface, dataclasses.replace(settings, response=fb.responses_from), conds)
+    resp = _responses(iface, settings, fb, conds)
     response_pulses = iface.pulses_used() - p0
     kx, ky = (np.asarray(v, dtype=float).copy() for v in iface.correctors())
     result = FeedbackResult(kx, ky, response_pulses=response_pulses)

@@ -267,9 +267,10 @@ class StrategyRun:
     beam: dict = field(default_factory=dict)  # the interface's beam account at the end
 
 
-def burst_pulses(burst_s: float) -> int:
-    """The machine pulses of a burst of `burst_s` seconds (> 0; pulse n at n / 50 s), at least 1."""
-    return max(1, int(round(float(burst_s) * PULSE_RATE)))
+def machine_pulses(seconds: float) -> int:
+    """The machine pulses in `seconds` of machine time (> 0; pulse n at n / 50 s), at least 1: a
+    periodic-DW period, a burst's length (dw_corrector's feedback_burst_s counts it so too)."""
+    return max(1, int(round(float(seconds) * PULSE_RATE)))
 
 
 def _nominal_pulses(iface: MachineInterface, n: int) -> None:
@@ -301,7 +302,7 @@ def run_strategy(iface: MachineInterface, strategy: Strategy, duration_pulses: i
     if kind == "none":
         _nominal_pulses(iface, end - p0)
     elif kind == "periodic-DW":
-        period = max(1, int(round(strategy.period_s * 50.0)))
+        period = machine_pulses(strategy.period_s)
         settings = strategy.correction_settings(dw)
         next_start = p0 + period
         while iface.pulses_used() < end:
@@ -348,7 +349,7 @@ def run_strategy(iface: MachineInterface, strategy: Strategy, duration_pulses: i
         if strategy.burst_s is None:
             res = run_feedback(iface, settings, fb, progress=step)
         else:  # window steps for the burst only, then golden-line holding the golden orbit as they left it
-            res = run_feedback_burst(iface, settings, fb, burst_pulses(strategy.burst_s), progress=step)
+            res = run_feedback_burst(iface, settings, fb, machine_pulses(strategy.burst_s), progress=step)
         run.line_steps = res.line_steps
     run.pulses = iface.pulses_used() - p0
     run.beam = iface.beam_account()
@@ -357,4 +358,4 @@ def run_strategy(iface: MachineInterface, strategy: Strategy, duration_pulses: i
 
 __all__ = ["CHUNK", "DEFAULT_PULSES", "DFS_ONLINE_DELTA", "DW_GOLDEN_GAIN", "KINDS", "LINED", "LINE_GAIN", "LINE_PULSES",
            "ONE_TO_ONE_PULSES", "ORBIT", "PATTERNED", "Strategy", "StrategyError", "StrategyRun", "TOWARD_TARGET",
-           "burst_pulses", "run_strategy"]
+           "machine_pulses", "run_strategy"]
